@@ -66,6 +66,8 @@ CALIBRATION_KINDS = (
     "spectrometer_certificate",
     "intensity_distribution",  # a lamp's relative distribution (goniophotometer), for ks
     "sphere_geometry",  # the sphere's drawing: radius, baffles, holder, ports (fisheye method)
+    "external_aperture",  # absolute method: aperture area (certificate), ka and β (characterised)
+    "reference_photometer",  # absolute method: the illuminance head's certificate (A/lx, s_rel)
 )
 # a record file's own "kind" field, as the virtual lab writes it -> our kind
 RECORD_KIND_ALIASES = {"standard_lamp_certificate": "lamp_certificate"}

@@ -40,7 +40,7 @@ from spherelab.photometry import (
     substitution_flux,
 )
 from spherelab.photometry import spectroradiometry as sr
-from spherelab.photometry.cie import planck
+from spherelab.photometry.cie import illuminant_a, planck
 from spherelab.photometry.colorimetry import TM30_METHOD, Colorimetry, colorimetry
 from spherelab.photometry.spectral import KM_LM_PER_W
 from spherelab.photometry.uncertainty import FluxUncertaintyBudget, monte_carlo_flux
@@ -133,14 +133,60 @@ def signal_rate(spectrum: Mapping[str, Any], dark: Mapping[str, Any]) -> np.ndar
 def calibration_spectrum(state: Mapping[str, Any], records: Mapping[str, dict[str, Any]],
                          wavelength_nm: np.ndarray) -> np.ndarray:
     """The calibration source's relative spectrum on ``wavelength_nm``: the standard lamp's
-    certificate (substitution) or the reference source's Planckian (absolute method)."""
+    certificate (substitution), a declared Planckian, or the source's spectrum as measured
+    (``measured``: :func:`measured_source_spectrum`, the absolute method's reference source)."""
     cal = state.get("calibration_source") or {}
+    if cal.get("kind") == "measured":
+        return measured_source_spectrum(state, records, wavelength_nm)
     if cal.get("kind") == "planck":
         return np.asarray(planck(wavelength_nm, float(cal["temperature_k"])))
     cert = record(records, f"standard_lamp.{cal.get('lamp')}", "the standard lamp's spectrum")
     spectrum: np.ndarray = np.interp(wavelength_nm, cert["wavelength_nm"],
                                      cert["relative_spectrum"], left=0.0, right=0.0)
     return spectrum
+
+
+def spectrometer_certificate(records: Mapping[str, dict[str, Any]]) -> dict[str, Any]:
+    """The spectroradiometer's certificate (its relative responsivity, measured outside the
+    sphere): the first ``spectrometer_certificate`` record."""
+    for key, rec in sorted(records.items()):
+        if isinstance(rec, Mapping) and (rec.get("kind") == "spectrometer_certificate"
+                                         or key.startswith("spectrometer_certificate.")):
+            return rec
+    raise CalibrationMissing("the reference source's spectrum is measured with the "
+                             "spectroradiometer: its certificate (relative responsivity) is "
+                             "missing; add a spectrometer_certificate record")
+
+
+def measured_source_spectrum(state: Mapping[str, Any], records: Mapping[str, dict[str, Any]],
+                             wavelength_nm: np.ndarray) -> np.ndarray:
+    """The relative spectrum of the source measured under ``state['spectra']['calibration']``
+    (the absolute method's external source, its beam in the sphere): the dark-corrected rate
+    over the spectroradiometer's certified responsivity and the sphere's T_rel(λ) (the light
+    reaches the spectroradiometer through the sphere), on ``wavelength_nm``; 0 where the
+    certificate, T_rel or the signal give nothing."""
+    spectra = state.get("spectra") or {}
+    dark = (state.get("dark") or {}).get("spectrum")
+    if dark is None or "calibration" not in spectra:
+        raise StepFailed("the reference source's spectrum was not measured; run the dark step "
+                         "and a 'spectrum' step with key = \"calibration\" while it is lit")
+    cal = spectra["calibration"]
+    wl = np.asarray(cal["wavelength_nm"], float)
+    rate = signal_rate(cal, dark)
+    cert = spectrometer_certificate(records)
+    t_rec = record(records, "sphere_t_rel", "the source's spectrum is measured through the "
+                   "sphere: its T_rel")
+    resp = np.interp(wl, cert["wavelength_nm"], cert["responsivity_rel"], left=0.0, right=0.0)
+    t = np.interp(wl, t_rec["wavelength_nm"], t_rec["t_rel"], left=0.0, right=0.0)
+    good = (resp > 0) & (t > 0) & (rate > 0)
+    if good.sum() < 10:
+        raise StepFailed("the calibration spectrum, the spectroradiometer's certificate and "
+                         "T_rel share almost no wavelengths; check the records' ranges")
+    source = np.zeros_like(wl)
+    source[good] = rate[good] / (resp[good] * t[good])
+    out: np.ndarray = np.interp(np.asarray(wavelength_nm, float), wl[good], source[good],
+                                left=0.0, right=0.0)
+    return out
 
 
 def measured_spectrum(state: Mapping[str, Any], records: Mapping[str, dict[str, Any]],
@@ -405,7 +451,8 @@ def flux_budget(*, i_dut: np.ndarray, i_std: np.ndarray, flux_std: tuple[float, 
                 factors_u: Mapping[str, FactorUncertainty], applied: set[str],
                 estimates: Mapping[str, float], parameters: Mapping[str, Any],
                 relative: Mapping[str, float], warnings: list[str], dut: str,
-                f1p: float | None, std_label: str = "i_std") -> FluxUncertaintyBudget:
+                f1p: float | None, std_label: str = "i_std",
+                flux_std_sources: Mapping[str, float] | None = None) -> FluxUncertaintyBudget:
     """The first-order budget with correlations and omitted-correction biases, and its
     Monte Carlo (GUM S1) beside it."""
     p = parameters
@@ -433,7 +480,8 @@ def flux_budget(*, i_dut: np.ndarray, i_std: np.ndarray, flux_std: tuple[float, 
     sources: dict[str, dict[str, float]] = {
         "i_dut": {"type A": a_dut, f"range gain ({r_dut:g} A)": gain},
         "i_std": {"type A": a_std, f"range gain ({r_std:g} A)": gain},
-        "flux_std": {flux_std[2]: flux_std[1] / flux_std[0]},
+        "flux_std": (dict(flux_std_sources) if flux_std_sources is not None
+                     else {flux_std[2]: flux_std[1] / flux_std[0]}),
     }
     methods = {"i_dut": "mean of readings (type A) + range gain (type B)",
                "i_std": "mean of readings (type A) + range gain (type B)",
@@ -653,12 +701,102 @@ def calibration_constant(state: Mapping[str, Any], records: Mapping[str, dict[st
 
 # --- absolute method -------------------------------------------------------------------------
 
+def reference_illuminance(state: Mapping[str, Any], records: Mapping[str, dict[str, Any]]
+                          ) -> dict[str, Any]:
+    """Ev at the precision aperture (3.10) from the reference photometer's readings (the
+    ``reference_illuminance`` step: head in the aperture plane, and capped for its dark) and
+    its certificate's responsivity R (A/lx): Ev = (ī − ī_dark)/R, with the type A uncertainty
+    of the two means and R's certified standard uncertainty."""
+    m = state.get("reference_illuminance") or {}
+    if not m.get("readings_a") or not m.get("dark_a"):
+        raise StepFailed("Ev was not measured: put a 'reference_illuminance' step (the reference "
+                         "photometer at the precision aperture, the source lit) before "
+                         "'compute_absolute'")
+    cert = record(records, "reference_photometer", "Ev needs the reference photometer's "
+                  "certificate (its responsivity in A/lx and s_rel)")
+    light = np.asarray(m["readings_a"], float)
+    dark = np.asarray(m["dark_a"], float)
+    signal = float(light.mean() - dark.mean())
+    if not signal > 0:
+        raise StepFailed(f"the reference photometer read no light at the aperture ({signal:.3g} "
+                         "A over its dark): is the head in the beam and the source lit?")
+    u_a = math.hypot(float(light.std(ddof=1)) / math.sqrt(light.size),
+                     float(dark.std(ddof=1)) / math.sqrt(dark.size))
+    r = float(cert["responsivity_a_per_lx"])
+    u_r = cert.get("u_responsivity_rel")
+    return {"illuminance_lx": signal / r, "signal_a": signal, "u_type_a_rel": u_a / signal,
+            "n": int(light.size), "n_dark": int(dark.size),
+            "u_responsivity_rel": None if u_r is None else float(u_r),
+            "instrument": m.get("instrument"), "calibration_source": cert.get(
+                "calibration_source", "CIE illuminant A")}
+
+
+def reference_mismatch(state: Mapping[str, Any], records: Mapping[str, dict[str, Any]],
+                       warnings: list[str], seed: int) -> FactorUncertainty:
+    """F_ref (3.8) of the reference source against the reference photometer, as (3.11) divides
+    by it: (3.8) with the head's calibration illuminant (CIE A) in the place of S_DUT and the
+    reference source's measured spectrum (:func:`measured_source_spectrum`) in that of S_cal,
+    the head's s_rel and no sphere (T = 1) — the head's reading per true lux of the source,
+    relative to illuminant A.  Its u by Monte Carlo over smooth errors of the head's s_rel and
+    of the measured spectrum (the spectroradiometer's and T_rel's)."""
+    head = record(records, "reference_photometer", "F_ref needs the reference photometer's "
+                  "s_rel")
+    wl = np.asarray(head["wavelength_nm"], float)
+    s_src = measured_source_spectrum(state, records, wl)
+    spectro = spectrometer_certificate(records)
+    t_rel = records.get("sphere_t_rel")
+    u_s = _warned(head, S_REL_U_FIELDS, DEFAULT_S_REL_U, "reference photometer s_rel",
+                  warnings)
+    u_spec = _warned(spectro, SPECTRO_U_FIELDS, DEFAULT_SPECTRO_U,
+                     "spectroradiometer (relative), reference source spectrum", warnings)
+    u_t = _warned(t_rel, T_REL_U_FIELDS, DEFAULT_T_REL_U, "sphere T_rel (reference source "
+                  "spectrum)", warnings)
+    arrays = []
+    for u, rec in ((u_s, head), (u_spec, spectro), (u_t, t_rel)):
+        arr = np.asarray(u, float)
+        if arr.ndim == 1 and arr.size != wl.size:
+            arr = np.interp(wl, (rec or {})["wavelength_nm"], arr)
+        arrays.append(arr)
+    return spectral_mismatch_uncertainty(
+        wl, illuminant_a(wl), s_src, head["s_rel"], None, u_s_rel=arrays[0],
+        u_cal_rel=np.hypot(arrays[1], arrays[2]), u_dut_rel=0.0, cal_in_dut=False,
+        n_basis=SPECTRAL_ERROR_BASIS, trials=2000, seed=seed,
+        assumptions=(f"spectral errors smooth over {SPECTRAL_ERROR_BASIS} basis frequencies",
+                     "the head's calibration source is CIE illuminant A"))
+
+
+def external_aperture(records: Mapping[str, dict[str, Any]], warnings: list[str]
+                      ) -> dict[str, float]:
+    """A, ka and β with their standard uncertainties from the ``external_aperture`` record."""
+    rec = record(records, "external_aperture", "Φ_ref = Ev·A needs the aperture's area, and "
+                 "cv (3.11) its ka and β")
+    out = {}
+    for key in ("area_m2", "ka", "beta"):
+        value = rec.get(key)
+        if value is None:
+            raise CalibrationMissing(f"the external_aperture record has no {key!r}; store the "
+                                     "aperture's certified area and the characterised ka, β")
+        out[key] = float(value)
+        u = rec.get(f"u_{key}")
+        if u is None:
+            warnings.append(f"external_aperture: the record carries no u_{key}; 0 assumed "
+                            "(store the certificate's / characterisation's uncertainty)")
+        out[f"u_{key}"] = float(u or 0.0)
+    return out
+
+
 def absolute_result(state: Mapping[str, Any], records: Mapping[str, dict[str, Any]], dut: str,
                     parameters: Mapping[str, Any]) -> dict[str, Any]:
-    """Φ_DUT = cv·(i_DUT/i_ref)·Φ_ref with Φ_ref = Ev·A (3.10), cv (3.11), ks (3.12), αv (3.13)."""
+    """Φ_DUT = cv·(i_DUT/i_ref)·Φ_ref with Φ_ref = Ev·A (3.10), cv (3.11), ks (3.12), αv (3.13).
+
+    Ev is measured (the reference photometer at the aperture, :func:`reference_illuminance`),
+    A, ka and β come from the ``external_aperture`` record, F_ref and F_DUT by (3.8) from the
+    reference source's spectrum measured with the spectroradiometer."""
     p = parameters
-    flux_ref = reference_flux(float(p["reference_illuminance_lx"]),
-                              float(p["aperture_area_m2"]))  # (3.10)
+    warnings: list[str] = []
+    ev = reference_illuminance(state, records)
+    aperture = external_aperture(records, warnings)
+    flux_ref = reference_flux(ev["illuminance_lx"], aperture["area_m2"])  # (3.10)
     srdf = record(records, "srdf", "ks needs the SRDF")
     theta = np.asarray(srdf["theta_deg"])
     phi = np.asarray(srdf["phi_deg"])
@@ -693,13 +831,13 @@ def absolute_result(state: Mapping[str, Any], records: Mapping[str, dict[str, An
     s_ref = calibration_spectrum(state, records, wl)
     t = np.interp(wl, t_rel["wavelength_nm"], t_rel["t_rel"])
     f_dut = float(spectral_mismatch(wl, s_dut, s_ref, s_rel["s_rel"], t))  # (3.8)
-    ka, beta, f_ref = float(p.get("ka", 1.0)), float(p.get("beta", 1.0)), float(p.get("F_ref",
-                                                                                         1.0))
+    ka, beta = aperture["ka"], aperture["beta"]
+    f_ref_u = reference_mismatch(state, records, warnings, _seed(dut, "F_ref"))
+    f_ref = float(f_ref_u.value)
     cv = absolute_correction_coefficient(ks, ka, alpha, f_dut, beta, f_ref)  # (3.11)
     i_ref = dark_corrected(state["reference"]["readings_a"], dark_a)
     i_dut = dark_corrected(state["duts"][dut]["readings_a"], dark_a)
     flux = substitution_flux(float(i_dut.mean()), float(i_ref.mean()), flux_ref, cv)
-    warnings: list[str] = []
     fac = {"ks_inputs": {"theta_deg": theta, "phi_deg": phi},
            "wavelength_nm": wl, "s_dut": s_dut, "s_cal": s_ref, "t_rel": t}
     if "ks_absolute" in fisheye and ks_source in ("auto", "fisheye"):
@@ -707,7 +845,8 @@ def absolute_result(state: Mapping[str, Any], records: Mapping[str, dict[str, An
     else:
         fac["ks_inputs"]["distribution"] = dist
     cal = state.get("calibration_source") or {}
-    cal_cert = None if cal.get("kind") == "planck" else f"standard_lamp.{cal.get('lamp')}"
+    cal_cert = (None if cal.get("kind") in ("planck", "measured")
+                else f"standard_lamp.{cal.get('lamp')}")
     ks_u = ks_component(fac, records, dut, k_map, warnings, srdf_ext=k_ext)
     f_u = f_component(fac, records, dut, warnings, cert_name=cal_cert)
     alpha_u = alpha_v_uncertainty(a_empty, a_dut,
@@ -715,18 +854,33 @@ def absolute_result(state: Mapping[str, Any], records: Mapping[str, dict[str, An
                                   seed=_seed(dut, "alpha"))
     s_rel_rec = records.get("photometer_s_rel") or {}
     f1p = s_rel_rec.get("f1_prime")
+    u_r = ev["u_responsivity_rel"]
+    if u_r is None:
+        u_r = 0.0
+        warnings.append("reference_photometer: the certificate states no u_responsivity_rel; "
+                        "0 assumed (store the calibration's uncertainty)")
+    ev_sources = {f"Ev type A ({ev['n']} readings, {ev['n_dark']} dark, "
+                  f"{ev['instrument']})": ev["u_type_a_rel"],
+                  "Ev: reference photometer responsivity (certificate)": u_r}
+    u_ev_rel = math.hypot(ev["u_type_a_rel"], u_r)
     budget = flux_budget(
         i_dut=i_dut, i_std=i_ref,
-        flux_std=(flux_ref, float(p.get("flux_ref_u_rel", 0.0)) * flux_ref,
-                  "Ev·A (3.10): parameter flux_ref_u_rel"),
+        flux_std=(flux_ref, u_ev_rel * flux_ref,
+                  "Ev (3.10): reference photometer readings and certificate"),
         factors_u={"ks": ks_u, "F": f_u, "alpha_v": alpha_u}, applied=set(ALL_CORRECTIONS),
         estimates={"ks": ks, "F": f_dut, "alpha_v": alpha}, parameters=p,
-        relative={"ka·β·F_ref": float(p.get("ka_beta_u_rel", 0.0))}, warnings=warnings,
-        dut=dut, f1p=None if f1p is None else float(f1p), std_label="i_ref")
+        relative={"A (aperture certificate)": aperture["u_area_m2"] / aperture["area_m2"],
+                  "ka (external_aperture record)": aperture["u_ka"] / ka,
+                  "β (external_aperture record)": aperture["u_beta"] / beta,
+                  "F_ref (3.8, reference photometer)": f_ref_u.u_relative},
+        warnings=warnings, dut=dut, f1p=None if f1p is None else float(f1p),
+        std_label="i_ref", flux_std_sources=ev_sources)
     power_w = float(np.mean([s["power_w"] for s in state["duts"][dut]["supply"]]))
     details, col = dut_details(state, records, dut, flux)
     out = {
         "dut": dut, "method": "absolute", "flux_lm": flux, "flux_ref_lm": flux_ref,
+        "reference_illuminance_lx": ev["illuminance_lx"],
+        "aperture_area_m2": aperture["area_m2"],
         "efficacy_lm_per_w": float(luminous_efficacy(flux, power_w)), "power_w": power_w,
         "ks": float(ks), "alpha_v": float(alpha), "F": f_dut, "F_ref": f_ref, "ka": ka,
         "beta": beta, "srdf_ext": k_ext, "srdf_ext_point": k_point,
@@ -903,12 +1057,24 @@ def absolute_sources(state: Mapping[str, Any], records: Mapping[str, dict[str, A
     """Per correction (and Φ_ref) the records and this run's measurements it came from."""
     ks = _ks_sources(state, records, dut, ks_method, ["srdf", f"distribution.{dut}"])
     cal = state.get("calibration_source") or {}
-    ref_records = ([] if cal.get("kind") == "planck"
+    ref_records = ([] if cal.get("kind") in ("planck", "measured")
                    else [f"standard_lamp.{cal.get('lamp')}"])
+    if cal.get("kind") == "measured":
+        ref_records = _spectrometer_record_names(records)
+    source_spectrum = [{**_measurement(state, "dark.spectrum"), "kind": "dark spectrum"},
+                       {**_measurement(state, "spectra.calibration"),
+                        "kind": "reference source spectrum"}]
     return {
-        "flux_ref": {"applied": True, "records": [], "parameters": [
-            "reference_illuminance_lx", "aperture_area_m2"],
-            "measurements": [_measurement(state, "reference")]},
+        "flux_ref": {"applied": True,
+                     "records": _records_used(records, ["reference_photometer",
+                                                        "external_aperture"]),
+                     "measurements": [_measurement(state, "reference_illuminance")]},
+        "i_ref": {"measurements": [_measurement(state, "reference")]},
+        "ka_beta": {"applied": True, "records": _records_used(records, ["external_aperture"])},
+        "F_ref": {"applied": True,
+                  "records": _records_used(records, ["reference_photometer", "sphere_t_rel",
+                                                     *_spectrometer_record_names(records)]),
+                  "measurements": source_spectrum},
         "ks": {"applied": True, **ks},
         "F": {"applied": True,
               "records": _records_used(records, ["photometer_s_rel", "sphere_t_rel",
@@ -919,6 +1085,11 @@ def absolute_sources(state: Mapping[str, Any], records: Mapping[str, dict[str, A
                     "measurements": [_measurement(state, "aux.empty"),
                                      _measurement(state, f"aux.{dut}")]},
     }
+
+
+def _spectrometer_record_names(records: Mapping[str, dict[str, Any]]) -> list[str]:
+    return sorted(k for k, r in records.items() if isinstance(r, Mapping) and (
+        r.get("kind") == "spectrometer_certificate" or k.startswith("spectrometer_certificate.")))
 
 
 def srdf_at(theta_deg: np.ndarray, phi_deg: np.ndarray, srdf: np.ndarray, theta: float,

@@ -342,12 +342,20 @@ def spectrum(ctx: StepContext, key: str, scans: int, target_fraction: float,
     slot(ctx.state, "spectra")[key] = entry
 
 
-@step("calibration_source", estimate=lambda p: 0.0, lamp=None, planck_temperature_k=None)
+@step("calibration_source", estimate=lambda p: 0.0, lamp=None, planck_temperature_k=None,
+      measured=False)
 def calibration_source(ctx: StepContext, lamp: str | None,
-                       planck_temperature_k: float | None) -> None:
-    """Declare the spectral calibration source: a standard lamp (certificate spectrum) or a
-    Planckian reference source of known temperature (absolute method)."""
-    if planck_temperature_k is not None:
+                       planck_temperature_k: float | None, measured: bool) -> None:
+    """Declare the spectral calibration source: a standard lamp (certificate spectrum), a
+    Planckian reference source of known temperature, or (``measured``) the lamp's spectrum as
+    the spectroradiometer measures it — the ``calibration`` spectrum over the
+    spectroradiometer's certified responsivity and the sphere's T_rel (absolute method)."""
+    if measured:
+        if lamp is None:
+            raise DefinitionError("calibration_source with measured = true needs lamp (the "
+                                  "source whose 'calibration' spectrum is measured)")
+        ctx.state["calibration_source"] = {"kind": "measured", "lamp": lamp}
+    elif planck_temperature_k is not None:
         ctx.state["calibration_source"] = {"kind": "planck",
                                            "temperature_k": float(planck_temperature_k)}
     elif lamp is not None:
@@ -355,6 +363,76 @@ def calibration_source(ctx: StepContext, lamp: str | None,
         ctx.state.setdefault("standard", {})["lamp"] = lamp
     else:
         raise DefinitionError("calibration_source needs lamp or planck_temperature_k")
+
+
+# --- the absolute method's reference photometer ----------------------------------------------
+
+class InstrumentMissing(StepFailed):
+    """The station lacks an instrument a step needs; the message names the station key."""
+
+
+def _reference_burst(ctx: StepContext, phot: Any, instrument: str, n: int, quantity: str
+                     ) -> list[float]:
+    burst = phot.read_burst(int(n))
+    values = [float(r.current_a) for r in burst.readings]
+    ctx.record(quantity, float(np.mean(values)), "A", instrument=instrument,
+               extra={"readings_a": values, "sdev_a": burst.statistics.sdev_a,
+                      "n": len(values)})
+    return values
+
+
+@step("reference_illuminance", estimate=lambda p: 180.0 + 2 * float(p["bursts"])
+      * float(p["n"]) * 0.1, lamp=REQUIRED, instrument="reference_photometer", n=20,
+      bursts=3, nplc=5.0)
+def reference_illuminance(ctx: StepContext, lamp: str, instrument: str, n: int, bursts: int,
+                          nplc: float) -> None:
+    """Ev at the precision aperture (3.10) with the reference (standard) photometer: its
+    picoammeter's zero correct and the head's dark (capped, away from the beam), then the
+    operator places the head in the aperture plane (it blocks the beam) — ``bursts`` × ``n``
+    readings of the lit ``lamp`` — and takes it away again.  The readings are kept under
+    ``reference_illuminance``; Ev, its type A uncertainty and the certificate's come from them
+    and the ``reference_photometer`` record when the result is computed (compute_absolute)."""
+    if not any(name == lamp for name in ctx.lamp_names.values()):
+        raise StepFailed(f"lamp {lamp!r} is not lit; put a 'light' and 'warm_up' step before "
+                         "'reference_illuminance'")
+    phot = ctx.instruments.extra_photometers.get(instrument)
+    if phot is None:
+        have = sorted(ctx.instruments.extra_photometers)
+        raise InstrumentMissing(
+            f"the station has no reference photometer {instrument!r}: the absolute method "
+            f"measures Ev at the precision aperture with it; add [instruments.{instrument}] "
+            "(the illuminance head's picoammeter) to the station file"
+            + (f", or name one of {', '.join(have)} as the step's instrument" if have else ""))
+    caps = phot.capabilities
+    if caps.nplc:
+        phot.configure(autorange=True, nplc=float(nplc))
+    else:
+        phot.configure(autorange=True)
+    if caps.zero_correct:
+        phot.zero_correct()
+        ctx.record("zero_correct", None, kind="note", instrument=instrument)
+    target = slot(ctx.state, "reference_illuminance")
+    target.update({"instrument": instrument, "lamp": lamp})
+    dark: list[float] = []
+    for _ in range(int(bursts)):
+        ctx.pause_point()
+        dark += _reference_burst(ctx, phot, instrument, n, "reference_head_dark_photocurrent")
+    target["dark_a"] = dark
+    ctx.operator(f"place the reference photometer head ({instrument}) in the plane of the "
+                 "precision aperture, centred on it, facing the source (it blocks the beam), "
+                 "then confirm", None)
+    target["placed_lab_time_s"] = target["lab_time_s"] = ctx.clock.now()
+    values: list[float] = []
+    for _ in range(int(bursts)):
+        ctx.pause_point()
+        ctx.watch()
+        values += _reference_burst(ctx, phot, instrument, n, "reference_head_photocurrent")
+    target["readings_a"] = values
+    ctx.operator(f"take the reference photometer head ({instrument}) away from the precision "
+                 "aperture (the beam enters the sphere again), cap it, then confirm", None)
+    target["removed_lab_time_s"] = ctx.clock.now()
+    ctx.record("reference_head_signal", float(np.mean(values) - np.mean(dark)), "A",
+               kind="computed", instrument=instrument)
 
 
 # --- results -------------------------------------------------------------------------------

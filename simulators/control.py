@@ -23,6 +23,9 @@
     POST   /repair      {"lamp": NAME}  fit a new filament (an operator action)
     GET    /stage       {"holds": "beam"|"camera"|"none", "angles_deg": [...] | null}
     PUT    /stage       {"holds": ...}  what the operator put on the rotation stage
+    GET    /reference_head  {"placed": bool}
+    PUT    /reference_head  {"placed": bool}  the operator puts the reference photometer's head
+                        in the precision aperture's plane (blocking the beam) or takes it away
 
 Errors are JSON ``{"error": message}`` with 400 (bad request), 404 (unknown path) or 405.
 """
@@ -96,6 +99,8 @@ class _Handler(BaseHTTPRequestHandler):
             ("POST", "/repair"): lambda: self._repair(lab),
             ("GET", "/stage"): lambda: self._stage_state(lab),
             ("PUT", "/stage"): lambda: self._set_stage(lab),
+            ("GET", "/reference_head"): lambda: {"placed": lab.reference_head_placed()},
+            ("PUT", "/reference_head"): lambda: self._place_reference_head(lab),
         }
         handler = routes.get((method, url.path))
         if handler is None:
@@ -189,6 +194,13 @@ class _Handler(BaseHTTPRequestHandler):
             raise _BadRequest('body must be {"holds": "beam" | "camera" | "none"}')
         lab.set_stage_load(body["holds"])
         return self._stage_state(lab)
+
+    def _place_reference_head(self, lab: VirtualLab) -> dict[str, Any]:
+        body = self._body()
+        placed = body.get("placed") if isinstance(body, dict) else None
+        if not isinstance(placed, bool):
+            raise _BadRequest('send {"placed": true} or {"placed": false}')
+        return {"placed": lab.place_reference_head(placed)}  # LabError: a 400
 
     def do_GET(self) -> None:
         self._route("GET")

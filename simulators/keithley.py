@@ -43,6 +43,9 @@ MODELS = {"keithley6485": "6485", "keithley6487": "6487"}
 BUFFER_SIZE = {"6485": 2500, "6487": 3000}
 TRIGGER_COUNT_MAX = 2048
 QUEUE_DEPTH = 10
+# the head on the picoammeter's input: the sphere's photometer head, or the lab's reference
+# photometer (the absolute method's illuminance head at the precision aperture)
+HEADS = ("sphere", "reference")
 
 
 class ScpiError(Exception):
@@ -144,12 +147,15 @@ class KeithleyEmulation:
                  firmware: str = "B04   Jun 13 2003 09:25:40/A02  /E",
                  line_frequency_hz: int = 60, offset_a: float = 3.0e-13,
                  zero_noise_a: float = 2.0e-15, seed: int = 6485,
-                 pace_integration: bool = True) -> None:
+                 pace_integration: bool = True, head: str = "sphere") -> None:
         if model not in BUFFER_SIZE:
             raise ValueError(f"model must be '6485' or '6487' (got {model!r})")
         if line_frequency_hz not in (50, 60):
             raise ValueError(f"line_frequency_hz must be 50 or 60 (got {line_frequency_hz!r})")
+        if head not in HEADS:
+            raise ValueError(f"head must be one of {', '.join(HEADS)} (got {head!r})")
         self.lab = lab
+        self.head = head
         self.model = model
         self.serial = serial
         self.firmware = firmware
@@ -217,12 +223,19 @@ class KeithleyEmulation:
         if self.zero_check:  # input shorted internally: only the instrument's own offset
             value = self.offset_a + self._rng.gauss(0.0, self.zero_noise_a)
         else:
-            value = self.lab.photometer_current_a(t) + self.offset_a
+            value = self._input_a(t) + self.offset_a
         if self.pace_integration:
             self.lab.clock.sleep(t / 2)
         if self.zero_correct:
             value -= self.zero_offset_a
         return value
+
+    def _input_a(self, integration_s: float) -> float:
+        """The photocurrent of the head on the input: the sphere's photometer head, or the
+        reference (illuminance) head of the absolute method."""
+        if self.head == "reference":
+            return float(self.lab.reference_head_current_a(integration_s))  # type: ignore[attr-defined]
+        return self.lab.photometer_current_a(integration_s)
 
     def _filtered(self) -> float:
         def one() -> float:
@@ -541,7 +554,8 @@ def start_servers(lab: LabPort) -> list[Endpoint]:
 
     Instrument params: ``serial``, ``firmware``, ``baud`` (9600), ``pty`` (true), ``tcp``
     (false) / ``tcp_port`` (serve TCP too, 0 = any free port), ``pace_baud`` (false),
-    ``line_frequency_hz`` (60), ``offset_a``, ``seed``."""
+    ``line_frequency_hz`` (60), ``offset_a``, ``seed``, ``head`` (``sphere``: the sphere's
+    photometer head; ``reference``: the lab's reference photometer at the aperture)."""
     endpoints = []
     for spec in lab.instruments:
         if spec.kind != "photometer" or spec.model not in MODELS:
@@ -551,7 +565,7 @@ def start_servers(lab: LabPort) -> list[Endpoint]:
         want_tcp = bool(p.get("tcp", False)) or "tcp_port" in p
         want_pty = bool(p.get("pty", True))
         options = {k: p[k] for k in ("serial", "firmware", "line_frequency_hz", "offset_a",
-                                     "seed") if k in p}
+                                     "seed", "head") if k in p}
         if "serial" in options:
             options["serial"] = str(options["serial"])
         _, server = serve(lab, spec.name, model=MODELS[spec.model], pty=want_pty,

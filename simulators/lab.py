@@ -53,46 +53,51 @@ class LabError(ValueError):
 
 # --- photometer head ---------------------------------------------------------------------------
 
+def mismatched_s_rel(t: Table, wavelength_nm: np.ndarray) -> tuple[np.ndarray, float]:
+    """s_rel(λ) of a head of chosen f1′ (``f1_prime_target``): V(λ) perturbed by a wavelength
+    shift and a blue leak, the perturbation's size tuned so f1_prime(s_rel) hits the target
+    [reconstructed]; returns (s_rel peak-normalised, its f1′)."""
+    f1_prime_target = t.number("f1_prime_target", minimum=0.0, maximum=0.2)
+    shift = t.number("shift_nm", 3.0)
+    leak = t.number("blue_leak", 0.02, minimum=0.0)
+    leak_nm = t.number("blue_leak_centre_nm", 420.0)
+    leak_w = t.number("blue_leak_width_nm", 25.0, exclusive_minimum=0.0)
+    v = quad.v_lambda(wavelength_nm)
+    gauss = np.exp(-(((wavelength_nm - leak_nm) / leak_w) ** 2))
+
+    def s_of(x: float) -> np.ndarray:
+        shifted = np.interp(wavelength_nm - x * shift, wavelength_nm, v, left=0.0, right=0.0)
+        return shifted + x * leak * gauss
+
+    def f1(x: float) -> float:
+        return quad.f1_prime(wavelength_nm, s_of(x)) - f1_prime_target
+
+    if f1_prime_target == 0.0 or (shift == 0.0 and leak == 0.0) or f1(0.0) >= 0.0:
+        x = 0.0
+    else:
+        hi = 1.0
+        while f1(hi) < 0:
+            hi *= 2.0
+            if hi > 1e4:
+                raise t.error("f1_prime_target", "unreachable with this shift_nm/blue_leak; "
+                              "enlarge them")
+        x = brentq(f1, 0.0, hi, xtol=1e-12)
+    s = s_of(x)
+    s_rel = s / s.max()
+    return s_rel, quad.f1_prime(wavelength_nm, s_rel)
+
+
 class PhotometerHead:
-    """s_rel(λ) of a chosen f1′: V(λ) perturbed by a wavelength shift and a blue leak, the
-    perturbation's size tuned so f1_prime(s_rel) hits the target [reconstructed]."""
+    """The sphere's photometer head: s_rel(λ) of a chosen f1′ (:func:`mismatched_s_rel`)."""
 
     def __init__(self, t: Table, wavelength_nm: np.ndarray) -> None:
         self.wavelength_nm = wavelength_nm
-        self.f1_prime_target = t.number("f1_prime_target", minimum=0.0, maximum=0.2)
         self.responsivity_a_per_lm = t.number("responsivity_a_per_lm", exclusive_minimum=0.0)
         self.dark_a = t.number("dark_current_a", 0.0)
         self.noise_rel_1s = t.number("noise_rel_1s", 0.0, minimum=0.0)
         self.noise_floor_a_1s = t.number("noise_floor_a_1s", 0.0, minimum=0.0)
-        shift = t.number("shift_nm", 3.0)
-        leak = t.number("blue_leak", 0.02, minimum=0.0)
-        leak_nm = t.number("blue_leak_centre_nm", 420.0)
-        leak_w = t.number("blue_leak_width_nm", 25.0, exclusive_minimum=0.0)
+        self.s_rel, self.f1_prime = mismatched_s_rel(t, wavelength_nm)
         t.done()
-        v = quad.v_lambda(wavelength_nm)
-        gauss = np.exp(-(((wavelength_nm - leak_nm) / leak_w) ** 2))
-
-        def s_of(x: float) -> np.ndarray:
-            shifted = np.interp(wavelength_nm - x * shift, wavelength_nm, v, left=0.0,
-                                right=0.0)
-            return shifted + x * leak * gauss
-
-        def f1(x: float) -> float:
-            return quad.f1_prime(wavelength_nm, s_of(x)) - self.f1_prime_target
-
-        if self.f1_prime_target == 0.0 or (shift == 0.0 and leak == 0.0) or f1(0.0) >= 0.0:
-            x = 0.0
-        else:
-            hi = 1.0
-            while f1(hi) < 0:
-                hi *= 2.0
-                if hi > 1e4:
-                    raise t.error("f1_prime_target", "unreachable with this shift_nm/blue_leak; "
-                                  "enlarge them")
-            x = brentq(f1, 0.0, hi, xtol=1e-12)
-        s = s_of(x)
-        self.s_rel = s / s.max()
-        self.f1_prime = quad.f1_prime(wavelength_nm, self.s_rel)
         self._weights = quad.trapezoid_weights(wavelength_nm) * self.s_rel
         self.scale = 1.0  # C, set by calibrate()
 
@@ -108,6 +113,34 @@ class PhotometerHead:
     def spectral_weights(self, per_flux: np.ndarray) -> np.ndarray:
         """w(λ) with i = w·Φe: C · trapezoid weight · s_rel · S(λ)."""
         return self.scale * self._weights * per_flux
+
+
+class IlluminanceHead:
+    """The reference (standard) photometer of the absolute method: an illuminance head read by
+    its own picoammeter, placed by the operator in the precision aperture's plane.  Its s_rel
+    is its own (:func:`mismatched_s_rel`), its responsivity R (A/lx) is for CIE illuminant A
+    (its certificate's calibration source), so for a spectral irradiance E(λ) it gives
+    i = C·∫E(λ)·s_rel(λ) dλ with C = R·Km∫A·V/∫A·s_rel [reconstructed]."""
+
+    def __init__(self, t: Table, wavelength_nm: np.ndarray) -> None:
+        self.wavelength_nm = wavelength_nm
+        self.responsivity_a_per_lx = t.number("responsivity_a_per_lx", exclusive_minimum=0.0)
+        # the certificate's standard uncertainty of R (what the calibration lab states)
+        self.responsivity_u_rel = t.number("responsivity_u_rel", 0.0, minimum=0.0)
+        self.dark_a = t.number("dark_current_a", 0.0)
+        self.noise_rel_1s = t.number("noise_rel_1s", 0.0, minimum=0.0)
+        self.noise_floor_a_1s = t.number("noise_floor_a_1s", 0.0, minimum=0.0)
+        self.serial = t.string("serial", "")
+        self.s_rel, self.f1_prime = mismatched_s_rel(t, wavelength_nm)
+        t.done()
+        self._weights = quad.trapezoid_weights(wavelength_nm) * self.s_rel
+        a = np.asarray(quad.cie.illuminant_a(wavelength_nm), float)
+        self.scale = (self.responsivity_a_per_lx * quad.luminous_flux(wavelength_nm, a)
+                      / float(self._weights @ a))
+
+    def current_a(self, spectral_irradiance_w_per_m2_nm: np.ndarray) -> float:
+        """Noise-free, dark-free photocurrent for this spectral irradiance at the head."""
+        return float(self.scale * (self._weights @ spectral_irradiance_w_per_m2_nm))
 
 
 @dataclass
@@ -144,6 +177,12 @@ class VirtualLab:
         self.wavelength_nm = np.linspace(start, start + (n - 1) * step, n)
         self.sphere = SphereModel.from_table(root.table("sphere"), self.wavelength_nm)
         self.photometer = PhotometerHead(root.table("photometer"), self.wavelength_nm)
+        # the absolute method's reference photometer (an illuminance head with its own
+        # picoammeter), when the lab has one; the operator places it in the aperture plane
+        self.reference_head: IlluminanceHead | None = (
+            IlluminanceHead(root.table("reference_photometer"), self.wavelength_nm)
+            if root.has("reference_photometer") else None)
+        self._reference_head_placed = False
         self._ambient = self._read_ambient(root.table("ambient"))
         self.lamps: dict[str, Lamp] = {}
         for name, t in root.named_tables("lamps").items():
@@ -578,6 +617,61 @@ class VirtualLab:
         with self._lock:
             return [dict(s) for s in self._setpoints]
 
+    # --- reference photometer at the precision aperture ---------------------------------------
+    def place_reference_head(self, placed: bool) -> bool:
+        """The operator puts the reference photometer's head in the precision aperture's plane
+        (``placed``: it then blocks the external beam, so none of it enters the sphere) or
+        takes it away again (capped: it sees no light)."""
+        with self._lock:
+            if placed and self.reference_head is None:
+                raise LabError("this lab has no reference photometer; add "
+                               "[reference_photometer] to the scenario")
+            self._reference_head_placed = bool(placed)
+            return self._reference_head_placed
+
+    def reference_head_placed(self) -> bool:
+        with self._lock:
+            return self._reference_head_placed
+
+    def _blocked(self, lamp: Lamp) -> bool:
+        """The lamp's light does not reach the sphere: an external beam with the reference
+        head in the aperture plane."""
+        return self._reference_head_placed and isinstance(lamp, ExternalReferenceSource)
+
+    def reference_head_signal_a(self, t_s: float | None = None) -> float:
+        """Noise-free, dark-free photocurrent of the reference head: in the aperture plane it
+        sees each lit external source's spectral irradiance at the aperture centre, the mean
+        Φe,in(λ)/A over the aperture divided by ka (ka = mean/centre); away, nothing."""
+        head = self.reference_head
+        if head is None:
+            raise LabError("this lab has no reference photometer")
+        with self._lock:
+            if not self._reference_head_placed:
+                return 0.0
+            t = self.clock.now() if t_s is None else t_s
+            total = 0.0
+            for lamp in self.lamps.values():
+                if isinstance(lamp, ExternalReferenceSource) and lamp.current_a() > 0:
+                    e_centre = lamp.spectral_flux_w_per_nm(t) / (
+                        lamp.aperture_area_m2 * lamp.ka)
+                    total += head.current_a(e_centre)
+            return total
+
+    def reference_head_current_a(self, integration_s: float = 0.02) -> float:
+        """One photocurrent sample of the reference head (signal + dark + noise)."""
+        head = self.reference_head
+        if head is None:
+            raise LabError("this lab has no reference photometer")
+        if (isinstance(integration_s, bool) or not isinstance(integration_s, numbers.Real)
+                or not integration_s > 0 or not math.isfinite(integration_s)):
+            raise LabError(f"integration_s must be > 0 seconds, got {integration_s!r}")
+        with self._lock:
+            signal = self.reference_head_signal_a()
+            sigma = math.hypot(head.noise_rel_1s * signal, head.noise_floor_a_1s) / math.sqrt(
+                integration_s)
+            noise = float(self._rng.normal(0.0, sigma)) if sigma > 0 else 0.0
+            return signal + head.dark_a + noise
+
     # --- photometer --------------------------------------------------------------------------
     def lit_lamps(self) -> list[str]:
         with self._lock:
@@ -589,7 +683,7 @@ class VirtualLab:
             t = self.clock.now() if t_s is None else t_s
             total = 0.0
             for name, lamp in self.lamps.items():
-                if lamp.current_a() <= 0:
+                if lamp.current_a() <= 0 or self._blocked(lamp):
                     continue
                 total += self._beam_factor(lamp) * self.photocurrent_of(
                     name, lamp.spectral_flux_w_per_nm(t), self._mounted)
@@ -662,7 +756,7 @@ class VirtualLab:
             t = self.clock.now()
             total = np.zeros_like(self.wavelength_nm)
             for name, lamp in self.lamps.items():
-                if lamp.current_a() > 0:
+                if lamp.current_a() > 0 and not self._blocked(lamp):
                     key = ("spectrum", name, self._mounted)
                     if key not in self._spectral:
                         self._spectral[key] = (self.signal_per_watt(name, self._mounted)
@@ -705,7 +799,7 @@ class VirtualLab:
             flux_total = 0.0
             for name, lamp in self.lamps.items():
                 flux = lamp.flux_lm(t)
-                if flux <= 0:
+                if flux <= 0 or self._blocked(lamp):
                     continue
                 flux_total += flux
                 if lamp.mountable:
@@ -729,4 +823,5 @@ class VirtualLab:
             }
 
 
-__all__ = ["LabError", "ManualClock", "PhotometerHead", "ScaledClock", "VirtualLab"]
+__all__ = ["IlluminanceHead", "LabError", "ManualClock", "PhotometerHead", "ScaledClock",
+           "VirtualLab", "mismatched_s_rel"]

@@ -388,8 +388,8 @@ class ExternalReferenceSource(TungstenLamp):
     centre illuminance (the standard photometer at the aperture centre reads Ev/ka), ``beta``
     the correction for the oblique first hit (the sphere responds to the beam by 1/β: the
     coating's departure from Lambert's law at oblique incidence, which the twin's Lambertian
-    wall does not model, applied as this factor) [reconstructed; F_ref = 1, an ideal standard
-    photometer]."""
+    wall does not model, applied as this factor) [reconstructed].  The standard photometer is
+    the lab's ``[reference_photometer]`` head (``lab.IlluminanceHead``), with its own s_rel."""
 
     kind = "external"
     mountable = False
@@ -404,6 +404,11 @@ class ExternalReferenceSource(TungstenLamp):
         self.port_phi_deg = t.number("port_phi_deg", 225.0, minimum=-360.0, maximum=360.0)
         self.ka = t.number("ka", 1.0, exclusive_minimum=0.0)
         self.beta = t.number("beta", 1.0, exclusive_minimum=0.0)
+        # the standard uncertainties the lab's records state: the aperture's area from its
+        # calibration certificate, ka and β from the lab's characterisation of the set-up
+        self.aperture_area_u_m2 = t.number("aperture_area_u_m2", 0.0, minimum=0.0)
+        self.ka_u = t.number("ka_u", 0.0, minimum=0.0)
+        self.beta_u = t.number("beta_u", 0.0, minimum=0.0)
         super().__init__(name, t, wavelength_nm, grid)
 
     def _certified_flux(self, t: Table) -> float:

@@ -2,8 +2,12 @@
 
 ``certificates`` — only what a lab receives from outside: the standard lamps' certificates
 (flux, spectrum, relative intensity), the photometer head's s_rel, the spectroradiometers'
-responsivity certificates, and the declared sphere geometry (the drawing: radius, baffles,
-lamp holder, ports). Everything else a lab must measure with the calibration protocols.
+responsivity certificates, the reference photometer's certificate (A/lx, s_rel), and the
+declared sphere geometry (the drawing: radius, baffles, lamp holder, ports). Everything else a
+lab must measure with the calibration protocols. Also in both modes the ``external_aperture``
+record of the absolute method: the aperture's area from its certificate, ka and β a lab's
+characterisation — here the twin's values, so the record is labelled ``virtual-lab-truth``
+(``provenance.fields`` says which field is which).
 
 ``all`` (the quick start's default) — the certificates plus every record the twin derives from
 its own truth: the SRDF, the sphere's T_rel, and for each served camera its ``camera_intrinsics``
@@ -32,7 +36,12 @@ CERTIFICATE_LABEL = "certificate"
 DRAWING_LABEL = "drawing"
 MODES = ("all", "certificates")
 # records a lab receives with its equipment (by record-name prefix)
-_CERTIFICATES = ("standard_lamp.", "photometer_s_rel", "spectrometer_certificate.")
+_CERTIFICATES = ("standard_lamp.", "photometer_s_rel", "spectrometer_certificate.",
+                 "reference_photometer")
+# records part certificate, part the lab's own characterisation: written in both modes; the
+# characterised values here are the twin's (labelled so), the certified ones say so per field
+_MIXED = {"external_aperture": {"area_m2": CERTIFICATE_LABEL, "ka": TRUTH_LABEL,
+                                "beta": TRUTH_LABEL}}
 
 
 def _base_provenance(lab: VirtualLab) -> dict[str, Any]:
@@ -85,7 +94,10 @@ def station_records(lab: VirtualLab, mode: str = "all") -> dict[str, dict[str, A
         raise ValueError(f"--calibrations {mode!r}: use one of {', '.join(MODES)}")
     out: dict[str, dict[str, Any]] = {}
     for name, rec in calibration_records(lab).items():
-        if _is_certificate(name):
+        if name in _MIXED:
+            out[name] = _labelled(rec, TRUTH_LABEL)
+            out[name]["provenance"]["fields"] = dict(_MIXED[name])
+        elif _is_certificate(name):
             out[name] = _labelled(rec, CERTIFICATE_LABEL)
         elif mode == "all":
             out[name] = _labelled(rec, TRUTH_LABEL)

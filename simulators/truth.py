@@ -101,11 +101,12 @@ def absolute_truth(lab: VirtualLab, dut: str, source: str) -> dict[str, float]:
     ks = _spatial(lab, source) / _spatial(lab, dut)
     alpha = self_absorption_alpha(lab, dut, None)
     f_dut = spectral_f(lab, dut, source)
-    f_ref = 1.0  # the standard photometer at the aperture is taken as ideal [reconstructed]
-    reading_lx = ext.illuminance_lx / ext.ka  # what it reads at the aperture centre
+    f_ref = reference_head_ratio(lab, source)
+    centre_lx = ext.illuminance_lx / ext.ka  # the true illuminance at the aperture centre
+    reading_lx = centre_lx * f_ref  # what the reference head reads there (noise-free)
     flux_ref = reading_lx * ext.aperture_area_m2  # (3.10) as the daemon computes it
-    # i_ext per lumen entering (its 1/β included), Φ_ref = Φ_in/ka
-    cv = current_per_lm(lab, source, None) * ext.ka / current_per_lm(lab, dut, dut)
+    # i_ext per lumen entering (its 1/β included), Φ_ref = Φ_in·F_ref/ka
+    cv = current_per_lm(lab, source, None) * ext.ka / (f_ref * current_per_lm(lab, dut, dut))
     return {
         "ks": ks,
         "alpha_v": alpha,
@@ -121,6 +122,18 @@ def absolute_truth(lab: VirtualLab, dut: str, source: str) -> dict[str, float]:
         "flux_ref_lm": flux_ref,
         "flux_in_lm": ext.certified_flux_lm,  # what truly enters at the rated current
     }
+
+
+def reference_head_ratio(lab: VirtualLab, source: str) -> float:
+    """What the reference head reads per true lux of the source's rated spectrum at the
+    aperture (its responsivity is for illuminant A): F_ref as (3.11) divides by it, 1 without
+    a reference head (an ideal standard photometer)."""
+    head = lab.reference_head
+    if head is None:
+        return 1.0
+    e = _rated_spectrum(lab, source)  # W/nm per lumen: the shape is what matters
+    return head.current_a(e) / (head.responsivity_a_per_lx * quad.luminous_flux(
+        lab.wavelength_nm, e))
 
 
 def lamp_truth(lab: VirtualLab, name: str, t_s: float) -> dict[str, Any]:
@@ -268,6 +281,31 @@ def calibration_records(lab: VirtualLab) -> dict[str, dict[str, Any]]:
             record = spectrometer_certificate(spec)
             record["provenance"] = _provenance(lab)
             records[f"spectrometer_certificate.{spec.name}"] = record
+    head = lab.reference_head
+    if head is not None:
+        # the illuminance head's calibration certificate: R (A/lx) for CIE illuminant A with
+        # its standard uncertainty, and the head's s_rel
+        served = [s.name for s in lab.instruments if s.kind == "photometer"
+                  and s.params.get("head") == "reference"]
+        records["reference_photometer"] = {
+            "kind": "reference_photometer", "provenance": _provenance(lab),
+            "instrument": served[0] if served else "reference_photometer",
+            "serial": head.serial,
+            "responsivity_a_per_lx": head.responsivity_a_per_lx,
+            "u_responsivity_rel": head.responsivity_u_rel,
+            "calibration_source": "CIE illuminant A",
+            "wavelength_nm": wl, "s_rel": head.s_rel.tolist(), "f1_prime": head.f1_prime,
+        }
+    for name in lab.lamps_of_kind("external"):
+        ext = lab.lamp(name)
+        assert isinstance(ext, ExternalReferenceSource)
+        # the aperture's area (its calibration certificate) and the set-up's ka and β (a lab
+        # characterisation; here the twin's own values)
+        records["external_aperture"] = {
+            "kind": "external_aperture", "provenance": _provenance(lab), "source": name,
+            "area_m2": ext.aperture_area_m2, "u_area_m2": ext.aperture_area_u_m2,
+            "ka": ext.ka, "u_ka": ext.ka_u, "beta": ext.beta, "u_beta": ext.beta_u,
+        }
     return records
 
 

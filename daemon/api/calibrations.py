@@ -431,6 +431,82 @@ def _sphere_geometry(payload: Any) -> dict[str, Any]:
                                for key in ("occluders", "ports", "shadows")}
 
 
+def _near_one(p: _P, key: str, what: str) -> float | None:
+    v = p.number(key)
+    if v is not None and not 0.9 < v < 1.1:
+        p.fail(f"payload.{key}", f"{v} is not near 1; {what} is a small correction factor "
+               "(a ratio, not a percentage)")
+    return v
+
+
+def _std_u(p: _P, key: str, of: float | None, limit_rel: float, unit: str) -> float | None:
+    u = p.number(key, positive=False, required=False)
+    if u is None:
+        p.fail(f"payload.{key}", "missing; give the standard uncertainty (k = 1) in " + unit
+               + " (0 if none is stated)")
+    elif u < 0:
+        p.fail(f"payload.{key}", "a standard uncertainty cannot be negative")
+    elif of is not None and u > limit_rel * abs(of):
+        p.fail(f"payload.{key}", f"{u} is more than {limit_rel:.0%} of the value {of}; give "
+               f"it in {unit} (k = 1)")
+    return u
+
+
+def _external_aperture(payload: Any) -> dict[str, Any]:
+    """The absolute method's external source set-up (3.10)–(3.11): the precision aperture's
+    area A from its certificate, ka (non-uniform illuminance over it) and β (oblique first
+    hit) from the lab's characterisation, each with its standard uncertainty."""
+    p = _P("external_aperture", payload)
+    area = p.number("area_m2")
+    if area is not None and area >= 0.01:
+        p.fail("payload.area_m2", f"{area} m² is no precision aperture (a few cm² at most); "
+               "give the area in m² (1 cm² = 1e-4 m²)")
+    u_area = _std_u(p, "u_area_m2", area, 0.05, "m²")
+    ka = _near_one(p, "ka", "ka")
+    u_ka = _std_u(p, "u_ka", ka, 0.05, "the factor's own units")
+    beta = _near_one(p, "beta", "β")
+    u_beta = _std_u(p, "u_beta", beta, 0.05, "the factor's own units")
+    p.done()
+    return {"area_m2": area, "u_area_m2": u_area, "ka": ka, "u_ka": u_ka, "beta": beta,
+            "u_beta": u_beta, "source": p.payload.get("source")}
+
+
+def _reference_photometer(payload: Any) -> dict[str, Any]:
+    """The absolute method's reference (illuminance) photometer's certificate: its
+    responsivity R in A/lx for the calibration source it names, R's standard uncertainty, the
+    head's s_rel (for F_ref, (3.8)), and the station instrument that reads it."""
+    problems: list[tuple[str, str]] = []
+    summary: dict[str, Any] = {}
+    try:
+        summary = _spectral("reference_photometer", "s_rel", peak_normalised=True)(payload)
+    except CalibrationInvalid as exc:
+        problems = list(exc.problems)
+    p = _P("reference_photometer", payload)
+    p.problems = problems
+    r = p.number("responsivity_a_per_lx")
+    if r is not None and r > 1e-3:
+        p.fail("payload.responsivity_a_per_lx", f"{r} A/lx is no photodiode's; give it in A/lx "
+               "(nA/lx × 1e-9)")
+    _std_u(p, "u_responsivity_rel", 1.0, 0.1, "relative units (a fraction, not %)")
+    source = p.payload.get("calibration_source", "CIE illuminant A")
+    if source not in CALIBRATION_ILLUMINANTS:
+        p.fail("payload.calibration_source", f"{source!r}: the head's calibration source must "
+               f"be one of {', '.join(CALIBRATION_ILLUMINANTS)} (F_ref (3.8) needs its "
+               "spectrum)")
+    inst = p.payload.get("instrument", "reference_photometer")
+    if not isinstance(inst, str) or not inst:
+        p.fail("payload.instrument", "name the station's photometer instrument that reads "
+               "this head (e.g. \"reference_photometer\")")
+    p.done()
+    return {**summary, "responsivity_a_per_lx": r, "instrument": inst,
+            "calibration_source": source}
+
+
+# the calibration sources a reference photometer's certificate may name (their spectra are
+# known: F_ref (3.8) needs them)
+CALIBRATION_ILLUMINANTS = ("CIE illuminant A",)
+
+
 VALIDATORS: dict[str, Callable[[Any], dict[str, Any]]] = {
     "srdf": _angular("srdf", "srdf", strictly_positive=True),
     "intensity_distribution": _angular("intensity_distribution", "relative_intensity",
@@ -442,6 +518,8 @@ VALIDATORS: dict[str, Callable[[Any], dict[str, Any]]] = {
     "lamp_certificate": _lamp_certificate,
     "spectrometer_certificate": _spectrometer_certificate,
     "sphere_geometry": _sphere_geometry,
+    "external_aperture": _external_aperture,
+    "reference_photometer": _reference_photometer,
 }
 
 

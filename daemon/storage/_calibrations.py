@@ -24,7 +24,8 @@ from .records import CalibrationRecord
 # the kinds a run holds one record of, under the kind's own name; the others hold one per item
 # (a standard lamp's certificate, a DUT's distribution, a spectroradiometer's certificate)
 SINGLE_RECORD_KINDS = ("srdf", "photometer_s_rel", "sphere_t_rel", "camera_intrinsics",
-                       "flat_field", "sphere_geometry")
+                       "flat_field", "sphere_geometry", "external_aperture",
+                       "reference_photometer")
 PER_ITEM_SLOT = {"lamp_certificate": "standard_lamp", "intensity_distribution": "distribution",
                  "spectrometer_certificate": "spectrometer_certificate"}
 

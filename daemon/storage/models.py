@@ -56,6 +56,8 @@ CALIBRATION_KINDS = (
     "spectrometer_certificate",  # maker's responsivity of a spectroradiometer (station file)
     "intensity_distribution",  # a lamp's relative distribution (goniophotometer), for ks
     "sphere_geometry",  # the sphere's drawing: radius, baffles, holder, ports (fisheye method)
+    "external_aperture",  # absolute method: aperture area (certificate), ka and β (characterised)
+    "reference_photometer",  # absolute method: the illuminance head's certificate (A/lx, s_rel)
 )
 
 JOURNAL_KINDS = ("reading", "computed", "note")
@@ -70,6 +72,8 @@ STATION_CALIBRATION_KINDS = (
     "flat_field",
     "spectrometer_certificate",
     "sphere_geometry",  # not a store kind yet (the station file's record); a station's if it is
+    "external_aperture",
+    "reference_photometer",
 )
 SHARED_CALIBRATION_KINDS = ("lamp_certificate", "intensity_distribution")
 # the owner of a sphere's calibration record that came in an imported run: no station id can

@@ -67,7 +67,13 @@ class Lab:
         while not self._stop.is_set():
             if self.auto_confirm:
                 for r in self.store.list_runs(state="awaiting_operator"):
-                    self.rig.lab.mount(r["awaiting"]["mount"])
+                    prompt = str(r["awaiting"].get("prompt") or "")
+                    if prompt.startswith("place the reference photometer head"):
+                        self.rig.lab.place_reference_head(True)  # blocks the external beam
+                    elif prompt.startswith("take the reference photometer head"):
+                        self.rig.lab.place_reference_head(False)
+                    else:
+                        self.rig.lab.mount(r["awaiting"]["mount"])
                     try:
                         self.service.confirm(r["id"])
                     except Exception:

@@ -9,14 +9,11 @@ from spherelab.daemon.sequencer import wait_for
 
 
 def _submit_absolute(lab, duts, **extra):
-    """The absolute run as a lab would submit it: what it knows of its reference source."""
-    ref = lab.rig.truth["duts"][duts[0]]["absolute"]["reference"]
+    """The absolute run as a lab would submit it: where its beam first hits the wall (the
+    set-up's geometry); Ev, A, ka, β and F_ref are measured or on record."""
     ext = lab.rig.lab.lamp("reference")
     return lab.submit(
-        "absolute", duts=duts, reference_illuminance_lx=ref["illuminance_reading_lx"],
-        aperture_area_m2=ref["aperture_area_m2"], ka=ref["ka"], beta=ref["beta"],
-        F_ref=ref["F_ref"], reference_temperature_k=ext.certified_temperature_k,
-        first_hit_theta_deg=ext.first_hit_theta_deg,
+        "absolute", duts=duts, first_hit_theta_deg=ext.first_hit_theta_deg,
         first_hit_phi_deg=ext.first_hit_phi_deg, **extra)  # the shipped protocol defaults
 
 
@@ -40,7 +37,12 @@ def test_absolute_method_within_0_1_percent(tmp_path):
             assert abs(r["ks"] / t["ks"] - 1) < 3e-4
             assert abs(r["alpha_v"] / t["alpha_v"] - 1) < 5e-4
             assert abs(r["F"] / t["F_dut"] - 1) < 5e-4
-            assert abs(r["flux_ref_lm"] / t["flux_ref_lm"] - 1) < 1e-12
+            # Ev measured with the reference photometer (noise, dark): Φ_ref within its type A
+            # and F_ref against the twin's noise-free reading
+            print(f"  Φ_ref {r['flux_ref_lm']:.6f} lm (twin {t['flux_ref_lm']:.6f}), F_ref "
+                  f"{r['F_ref']:.6f} (twin {t['F_ref']:.6f})")
+            assert abs(r["flux_ref_lm"] / t["flux_ref_lm"] - 1) < 2e-4
+            assert abs(r["F_ref"] / t["F_ref"] - 1) < 2e-4
     finally:
         lab.close()
 
