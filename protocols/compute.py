@@ -1069,7 +1069,7 @@ def absolute_sources(state: Mapping[str, Any], records: Mapping[str, dict[str, A
                      "records": _records_used(records, ["reference_photometer",
                                                         "external_aperture"]),
                      "measurements": [_measurement(state, "reference_illuminance")]},
-        "i_ref": {"measurements": [_measurement(state, "reference")]},
+        "i_ref": {"applied": True, "measurements": [_measurement(state, "reference")]},
         "ka_beta": {"applied": True, "records": _records_used(records, ["external_aperture"])},
         "F_ref": {"applied": True,
                   "records": _records_used(records, ["reference_photometer", "sphere_t_rel",

@@ -491,7 +491,16 @@ class CorrectionSources(Stored):
     """Per correction (and the reference flux) what it came from."""
 
     flux_std: CorrectionSource | None = Field(None, description="Φ_std: the standard lamp")
-    flux_ref: CorrectionSource | None = Field(None, description="Φ_ref = Ev·A (3.10)")
+    flux_ref: CorrectionSource | None = Field(
+        None, description="Φ_ref = Ev·A (3.10): the reference photometer's Ev readings, its "
+        "certificate and the aperture's record")
+    i_ref: CorrectionSource | None = Field(
+        None, description="the sphere photometer's readings of the reference flux")
+    ka_beta: CorrectionSource | None = Field(None, description="ka and β of (3.11): the "
+                                             "external_aperture record")
+    F_ref: CorrectionSource | None = Field(
+        None, description="F_ref (3.8): the reference photometer's s_rel and the reference "
+        "source's measured spectrum")
     ks: CorrectionSource | None = None
     F: CorrectionSource | None = None
     alpha_v: CorrectionSource | None = None
@@ -519,6 +528,11 @@ class DutResult(BaseModel):
                                   "photocurrent, A")
     flux_std_lm: float | None = Field(None, description="Φ_std from the certificate, lm")
     flux_ref_lm: float | None = Field(None, description="Φ_ref = Ev·A (3.10), lm")
+    reference_illuminance_lx: float | None = Field(
+        None, description="Ev at the precision aperture, measured with the reference "
+        "photometer, lx (3.10)")
+    aperture_area_m2: float | None = Field(None, description="A of (3.10), from the "
+                                           "external_aperture record, m²")
     F_ref: float | None = Field(None, description="reference source's spectral mismatch")
     ka: float | None = Field(None, description="aperture correction (3.11)")
     beta: float | None = Field(None, description="β of (3.11)")

@@ -211,13 +211,9 @@ def test_absolute_method_result_is_complete_too(tmp_path):
     lab = Lab(tmp_path, scenario="small", seed=3)
     try:
         dut = lab.rig.lab.lamps_of_kind("dut")[0]
-        ref = lab.rig.truth["duts"][dut]["absolute"]["reference"]
         ext = lab.rig.lab.lamp("reference")
         rid = lab.submit(
-            "absolute", duts=[dut], reference_illuminance_lx=ref["illuminance_reading_lx"],
-            aperture_area_m2=ref["aperture_area_m2"], ka=ref["ka"], beta=ref["beta"],
-            F_ref=ref["F_ref"], reference_temperature_k=ext.certified_temperature_k,
-            first_hit_theta_deg=ext.first_hit_theta_deg,
+            "absolute", duts=[dut], first_hit_theta_deg=ext.first_hit_theta_deg,
             first_hit_phi_deg=ext.first_hit_phi_deg, **FAST)
         state = wait_for(lab.store, rid, ("completed", "failed"), 300)
         assert state["state"] == "completed", state["failure_reason"]
@@ -233,8 +229,10 @@ def test_absolute_method_result_is_complete_too(tmp_path):
     assert r["stabilisation"]["stable"] is True
     assert r["voltage_v"] > 0 and r["current_a"] > 0 and r["ambient_temperature_c"] is not None
     src = r["correction_sources"]
-    assert set(src) == {"flux_ref", "ks", "F", "alpha_v"}
-    assert src["F"]["calibration_source"]["kind"] == "planck"
+    assert set(src) == {"flux_ref", "i_ref", "ka_beta", "F_ref", "ks", "F", "alpha_v"}
+    assert src["F"]["calibration_source"]["kind"] == "measured"
+    assert {r["record"] for r in src["flux_ref"]["records"]} == {"reference_photometer",
+                                                                  "external_aperture"}
     assert {m["state_key"] for m in src["alpha_v"]["measurements"]} == {"aux.empty",
                                                                           f"aux.{dut}"}
     assert len(r["tm30"]["rf_hj"]) == 16 and set(r["ri"]) == {f"R{i}" for i in range(1, 15)}

@@ -273,16 +273,27 @@ def test_absolute_method_with_true_corrections_recovers_dut_flux(manual_clock, s
     lab = VirtualLab.from_scenario("small", clock=manual_clock, seed=3)
     ch_ref = light(lab, manual_clock, soft_ramp, "reference")  # empty sphere
     s_ref = lab.photometer_signal_a()
+    # the reference photometer in the aperture plane: it blocks the beam and reads Ev there
+    assert lab.reference_head_signal_a() == 0.0  # capped, away from the aperture
+    lab.place_reference_head(True)
+    assert lab.photometer_signal_a() == 0.0
+    head_lx = lab.reference_head_signal_a() / SMALL["reference_photometer"][
+        "responsivity_a_per_lx"]
+    lab.place_reference_head(False)
+    assert lab.photometer_signal_a() == s_ref
     soft_ramp(lab, manual_clock, ch_ref, 0.0, 20.0)
     dark(lab, ch_ref)
     for dut in lab.lamps_of_kind("dut"):
         ch = light(lab, manual_clock, soft_ramp, dut)
         s_dut = lab.photometer_signal_a()
         a = truth(lab)["duts"][dut]["absolute"]["reference"]
-        # Φ_ref = Ev·A from the standard photometer's reading (3.10); cv per (3.11)
+        # Φ_ref = Ev·A from the standard photometer's reading (3.10): the centre's Ev (mean/ka)
+        # as the head reads the source's spectrum (F_ref); cv per (3.11)
+        ext = SMALL["lamps"]["reference"]
+        assert a["illuminance_reading_lx"] == pytest.approx(head_lx, rel=1e-9)
         assert a["flux_ref_lm"] == pytest.approx(
-            SMALL["lamps"]["reference"]["illuminance_lx"] / SMALL["lamps"]["reference"]["ka"]
-            * SMALL["lamps"]["reference"]["aperture_area_m2"], rel=1e-12)
+            ext["illuminance_lx"] / ext["ka"] * a["F_ref"] * ext["aperture_area_m2"], rel=1e-12)
+        assert abs(a["F_ref"] - 1) > 1e-3  # the head's mismatch matters at this level
         est = a["cv"] * s_dut / s_ref * a["flux_ref_lm"]
         assert est == pytest.approx(SMALL["lamps"][dut]["rated_flux_lm"], rel=1e-9)
         soft_ramp(lab, manual_clock, ch, 0.0, 10.0)

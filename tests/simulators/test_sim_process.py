@@ -121,7 +121,8 @@ def test_sim_process_in_python_without_instrument_modules(tmp_path):
         assert "absolute" in data["duts"]["led_small"]
         assert set(doc["calibrations"]) == {"srdf", "photometer_s_rel", "sphere_t_rel",
                                             "standard_lamps", "spectrometers",
-                                            "sphere_geometry"}
+                                            "sphere_geometry", "reference_photometer",
+                                            "external_aperture"}
         assert data["cameras"] == {}  # no camera served, none declared
     finally:
         sim.close()
