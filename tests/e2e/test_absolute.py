@@ -1,6 +1,11 @@
 """The second scenario (``small``: a 0.5 m sphere with an external reference source through a
 precision aperture) through the absolute method (3.10)–(3.13), over REST against ``spherelab
-sim --scenario small``; every DUT against ``spherelab sim truth --scenario small``."""
+sim --scenario small``; every DUT against ``spherelab sim truth --scenario small``.
+
+Nothing of the reference flux is typed: Ev is measured with the reference photometer (its own
+picoammeter; the operator places its head at the aperture and takes it away), A, ka and β come
+from the uploaded ``external_aperture`` record, F_ref and F_DUT by (3.8) from the source's
+spectrum measured with the spectroradiometer and the ``reference_photometer`` certificate."""
 
 from __future__ import annotations
 
@@ -12,6 +17,10 @@ from typing import Any
 
 import pytest
 from e2ekit import SPHERELAB, LabDaemon, Operator, SseFollower, submit, wait_state
+
+# typed inputs the absolute method no longer takes: each is measured or on record now
+NOT_TYPED = ("reference_illuminance_lx", "aperture_area_m2", "ka", "beta", "F_ref",
+             "reference_temperature_k", "ka_beta_u_rel", "flux_ref_u_rel")
 
 FLUX_REL = 5e-4
 EFFICACY_REL = 1e-3
@@ -32,21 +41,44 @@ def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LabDaemon]:
         daemon.close()
 
 
+class ApertureOperator(Operator):
+    """An operator who also places the reference photometer's head in the precision aperture's
+    plane when asked, and takes it away (the simulator's ``PUT /reference_head``); every other
+    prompt is a mount, as :class:`Operator` does."""
+
+    def __init__(self, lab: LabDaemon) -> None:
+        self.prompts: list[str] = []
+        super().__init__(lab)
+
+    def _act(self, awaiting: dict[str, Any]) -> dict[str, Any]:
+        prompt = str(awaiting.get("prompt") or "")
+        self.prompts.append(prompt)
+        if prompt.startswith("place the reference photometer head"):
+            return {"prompt": prompt, **self.control.put("/reference_head", {"placed": True})}
+        if prompt.startswith("take the reference photometer head"):
+            return {"prompt": prompt, **self.control.put("/reference_head", {"placed": False})}
+        return super()._act(awaiting)
+
+
 @pytest.fixture(scope="module")
-def absolute_run(lab: LabDaemon, operator: Operator) -> dict[str, Any]:
+def operator(lab: LabDaemon) -> Iterator[ApertureOperator]:
+    op = ApertureOperator(lab)
+    yield op
+    op.close()
+
+
+@pytest.fixture(scope="module")
+def absolute_run(lab: LabDaemon, operator: ApertureOperator) -> dict[str, Any]:
     truth = lab.truth()
     duts = [n for n, lamp in truth["lamps"].items() if lamp["kind"] == "dut"]
     scen = tomllib.loads(Path(lab.station_doc["simulator"]["scenario_file"]).read_text())
     ext = scen["lamps"]["reference"]
-    # what the lab knows of its reference source: the illuminance meter's reading over the
-    # precision aperture, the aperture's area, ka and β from its characterisation
-    ref = truth["duts"][duts[0]]["absolute"]["reference"]
-    params = {"duts": duts, "reference_illuminance_lx": ref["illuminance_reading_lx"],
-              "aperture_area_m2": ref["aperture_area_m2"], "ka": ref["ka"],
-              "beta": ref["beta"], "F_ref": ref["F_ref"],
-              "reference_temperature_k": ext["certified_temperature_k"],
-              "first_hit_theta_deg": ext["first_hit_theta_deg"],
+    # what the lab types: its DUTs and where its beam first hits the wall (the set-up's
+    # geometry); Ev, A, ka, β and F_ref are measured or on record
+    params = {"duts": duts, "first_hit_theta_deg": ext["first_hit_theta_deg"],
               "first_hit_phi_deg": ext["first_hit_phi_deg"]}  # the shipped protocol defaults
+    refused = lab.api.post("/protocols/validate", {"protocol": "absolute", "parameters": {
+        **params, "reference_illuminance_lx": 2000.0}}, expect=200)
     report = lab.api.post("/protocols/validate", {"protocol": "absolute",
                                                    "parameters": params}, expect=200)
     run_id = submit(lab.api, "absolute", params)
@@ -56,7 +88,7 @@ def absolute_run(lab: LabDaemon, operator: Operator) -> dict[str, Any]:
     sse.close()
     return {"truth": truth, "duts": duts, "run": run, "report": report, "sse": sse,
             "result": lab.api.get(f"/runs/{run_id}/result") if run["state"] == "completed"
-            else None, "scenario": scen}
+            else None, "scenario": scen, "refused": refused, "prompts": list(operator.prompts)}
 
 
 def test_absolute_run_completes(absolute_run: dict[str, Any]) -> None:
@@ -84,7 +116,51 @@ def test_every_dut_against_truth(absolute_run: dict[str, Any]) -> None:
         assert abs(got["cct_k"] - truth["duts"][dut]["cct_k"]) < CCT_K
         assert abs(got["ks"] / t["ks"] - 1) < FLUX_REL
         assert abs(got["alpha_v"] / t["alpha_v"] - 1) < FLUX_REL
-        assert abs(got["flux_ref_lm"] / t["flux_ref_lm"] - 1) < 1e-9
+        # measured: Ev by the reference photometer (noise, dark), F_ref and F_DUT by (3.8) from
+        # the source's measured spectrum, against the twin's noise-free values
+        print(f"  Φ_ref {got['flux_ref_lm']:.6f} lm (twin {t['flux_ref_lm']:.6f}), F_ref "
+              f"{got['F_ref']:.6f} (twin {t['F_ref']:.6f}), F {got['F']:.6f} (twin "
+              f"{t['F_dut']:.6f}), ka {got['ka']}, β {got['beta']}")
+        assert abs(got["flux_ref_lm"] / t["flux_ref_lm"] - 1) < 3e-4
+        assert abs(got["F_ref"] / t["F_ref"] - 1) < 2e-4
+        assert abs(got["F"] / t["F_dut"] - 1) < 3e-4
+        assert (got["ka"], got["beta"]) == (t["ka"], t["beta"])  # the record's
+
+
+def test_the_budget_takes_each_measured_input(absolute_run: dict[str, Any]) -> None:
+    assert absolute_run["result"] is not None, absolute_run["run"]["failure_reason"]
+    for dut in absolute_run["duts"]:
+        got = absolute_run["result"]["duts"][dut]
+        names = {c["name"]: c for c in got["uncertainty"]["components"]}
+        for part in ("A (aperture certificate)", "ka (external_aperture record)",
+                     "β (external_aperture record)", "F_ref (3.8, reference photometer)"):
+            assert names[part]["u_relative"] > 0, (dut, part)
+        assert "ka·β·F_ref" not in names
+        ev = {s["name"]: s["u_relative"] for s in names["flux_std"]["sources"]}
+        assert any(k.startswith("Ev type A") and u > 0 for k, u in ev.items()), ev
+        assert ev["Ev: reference photometer responsivity (certificate)"] == 0.002
+        src = got["correction_sources"]
+        assert {r["record"] for r in src["flux_ref"]["records"]} == {"reference_photometer",
+                                                                      "external_aperture"}
+        assert src["F"]["calibration_source"]["kind"] == "measured"
+
+
+def test_the_operator_placed_and_removed_the_reference_head(absolute_run: dict[str, Any]
+                                                            ) -> None:
+    prompts = absolute_run["prompts"]
+    placed = [i for i, p in enumerate(prompts) if p.startswith("place the reference photometer")]
+    removed = [i for i, p in enumerate(prompts) if p.startswith("take the reference photometer")]
+    assert len(placed) == len(removed) == 1 and placed[0] < removed[0], prompts
+
+
+def test_typed_reference_inputs_are_refused(absolute_run: dict[str, Any]) -> None:
+    # Ev is measured now: a typed reference_illuminance_lx is an unknown parameter
+    refused = absolute_run["refused"]
+    assert not refused["valid"]
+    assert any("reference_illuminance_lx" in str(p) for p in refused["problems"]), refused
+    definition = tomllib.loads((Path(__file__).parents[2] / "protocols" / "definitions"
+                                / "absolute.toml").read_text())
+    assert not set(NOT_TYPED) & set(definition["parameters"])
 
 
 def test_station_file_of_small_scenario_is_served_as_written(lab: LabDaemon) -> None:
