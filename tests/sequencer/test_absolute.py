@@ -69,3 +69,31 @@ def test_absolute_method_takes_ks_from_the_fisheye_camera(tmp_path):
             assert abs(err) < 1e-3
     finally:
         lab.close()
+
+
+def test_the_dry_run_names_the_missing_absolute_records(tmp_path):
+    lab = Lab(tmp_path, scenario="small", seed=3)
+    try:
+        cal = lab.rig.station.calibrations
+        for key in ("external_aperture", "reference_photometer"):
+            cal.pop(key)
+        report = lab.sequencer.validate("absolute", {"duts": ["led_small"]})
+        assert not report.valid
+        messages = " ".join(p.message for p in report.problems)
+        assert "'external_aperture'" in messages and "'reference_photometer'" in messages
+    finally:
+        lab.close()
+
+
+def test_a_station_without_the_reference_photometer_fails_saying_which(tmp_path):
+    lab = Lab(tmp_path, scenario="small", seed=3)
+    inst = lab.rig.station.instruments.pop("reference_photometer")  # the station lacks it
+    try:
+        rid = _submit_absolute(lab, ["led_small"], readings_n=3, readings_bursts=1)
+        run = wait_for(lab.store, rid, ("completed", "failed"), 300)
+        assert run["state"] == "failed"
+        assert "no reference photometer 'reference_photometer'" in run["failure_reason"]
+        assert "[instruments.reference_photometer]" in run["failure_reason"]
+    finally:
+        lab.close()
+        inst.worker.run(inst.driver.close)
