@@ -45,6 +45,21 @@ def station_report(station: Any, lamp_table: dict[str, dict[str, Any]],
                                 "fisheye pipeline")
             except (DefinitionError, StepFailed, ValueError) as exc:
                 report.problem(p.name, str(exc))
+    # the absolute method's reference photometer: a second photometer instrument the step reads
+    photometers = {n for n, i in station.instruments.items() if i.kind == "photometer"}
+    try:
+        calls = definition.expand(params)
+    except (DefinitionError, ValueError):
+        calls = []  # the definition's own checks name it
+    for call in calls:
+        if call.step == "reference_illuminance":
+            name = call.params.get("instrument", "reference_photometer")
+            if name not in photometers:
+                report.problem("instruments", f"no reference photometer {name!r} in the station: "
+                               "the absolute method measures Ev at the precision aperture with "
+                               f"it; add [instruments.{name}] (the illuminance head's "
+                               "picoammeter) to the station file")
+            break
     for kind in definition.requires_calibrations:
         if kind not in ctx.calibrations:
             report.problem("calibrations", f"no {kind!r} record; add it to the station's "

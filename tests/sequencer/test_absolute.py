@@ -89,6 +89,10 @@ def test_a_station_without_the_reference_photometer_fails_saying_which(tmp_path)
     lab = Lab(tmp_path, scenario="small", seed=3)
     inst = lab.rig.station.instruments.pop("reference_photometer")  # the station lacks it
     try:
+        report = lab.sequencer.validate("absolute", {"duts": ["led_small"]})
+        assert not report.valid
+        assert any(p.parameter == "instruments" and "[instruments.reference_photometer]"
+                   in p.message for p in report.problems), report.problems
         rid = _submit_absolute(lab, ["led_small"], readings_n=3, readings_bursts=1)
         run = wait_for(lab.store, rid, ("completed", "failed"), 300)
         assert run["state"] == "failed"
