@@ -109,6 +109,10 @@ class LabPort(Protocol):
         """One photocurrent sample of the sphere photometer head (signal + dark + noise,
         noise shrinking with the integration time)."""
 
+    # A lab with the absolute method's reference photometer also offers
+    # ``reference_head_current_a(integration_s)``: one sample of that head's photocurrent (the
+    # picoammeter simulator with ``head = "reference"`` reads it); not every lab has one.
+
     # --- faults -------------------------------------------------------------------------
     def take_fault(self, instrument: str) -> Fault | None:
         """The fault that applies to the next exchange of ``instrument``, if any; one-shot

@@ -79,6 +79,12 @@ def absolute_run(lab: LabDaemon, operator: ApertureOperator) -> dict[str, Any]:
               "first_hit_phi_deg": ext["first_hit_phi_deg"]}  # the shipped protocol defaults
     refused = lab.api.post("/protocols/validate", {"protocol": "absolute", "parameters": {
         **params, "reference_illuminance_lx": 2000.0}}, expect=200)
+    # the sphere's T_rel measured (with the standard lamp's certificate and the
+    # spectroradiometer's): the reference source's measured spectrum is divided by it
+    std = next(n for n, lamp in truth["lamps"].items() if lamp["kind"] == "standard")
+    t_rel_run = submit(lab.api, "spectral_throughput", {"standard_lamp": std})
+    t_rel_state = wait_state(lab.api, t_rel_run, timeout_s=400)
+    assert t_rel_state["state"] == "completed", t_rel_state["failure_reason"]
     report = lab.api.post("/protocols/validate", {"protocol": "absolute",
                                                    "parameters": params}, expect=200)
     run_id = submit(lab.api, "absolute", params)
@@ -88,7 +94,8 @@ def absolute_run(lab: LabDaemon, operator: ApertureOperator) -> dict[str, Any]:
     sse.close()
     return {"truth": truth, "duts": duts, "run": run, "report": report, "sse": sse,
             "result": lab.api.get(f"/runs/{run_id}/result") if run["state"] == "completed"
-            else None, "scenario": scen, "refused": refused, "prompts": list(operator.prompts)}
+            else None, "scenario": scen, "refused": refused, "prompts": list(operator.prompts),
+            "t_rel_run": t_rel_run}
 
 
 def test_absolute_run_completes(absolute_run: dict[str, Any]) -> None:
@@ -143,6 +150,10 @@ def test_the_budget_takes_each_measured_input(absolute_run: dict[str, Any]) -> N
         assert {r["record"] for r in src["flux_ref"]["records"]} == {"reference_photometer",
                                                                       "external_aperture"}
         assert src["F"]["calibration_source"]["kind"] == "measured"
+        used = got["provenance"]["calibrations"]
+        assert used["sphere_t_rel"]["source"] == f"run:{absolute_run['t_rel_run']}"
+        for kind in ("reference_photometer", "external_aperture"):
+            assert used[kind]["source"] == "upload", used[kind]
 
 
 def test_the_operator_placed_and_removed_the_reference_head(absolute_run: dict[str, Any]
