@@ -9,14 +9,11 @@ from spherelab.daemon.sequencer import wait_for
 
 
 def _submit_absolute(lab, duts, **extra):
-    """The absolute run as a lab would submit it: what it knows of its reference source."""
-    ref = lab.rig.truth["duts"][duts[0]]["absolute"]["reference"]
+    """The absolute run as a lab would submit it: where its beam first hits the wall (the
+    set-up's geometry); Ev, A, ka, β and F_ref are measured or on record."""
     ext = lab.rig.lab.lamp("reference")
     return lab.submit(
-        "absolute", duts=duts, reference_illuminance_lx=ref["illuminance_reading_lx"],
-        aperture_area_m2=ref["aperture_area_m2"], ka=ref["ka"], beta=ref["beta"],
-        F_ref=ref["F_ref"], reference_temperature_k=ext.certified_temperature_k,
-        first_hit_theta_deg=ext.first_hit_theta_deg,
+        "absolute", duts=duts, first_hit_theta_deg=ext.first_hit_theta_deg,
         first_hit_phi_deg=ext.first_hit_phi_deg, **extra)  # the shipped protocol defaults
 
 
@@ -40,7 +37,12 @@ def test_absolute_method_within_0_1_percent(tmp_path):
             assert abs(r["ks"] / t["ks"] - 1) < 3e-4
             assert abs(r["alpha_v"] / t["alpha_v"] - 1) < 5e-4
             assert abs(r["F"] / t["F_dut"] - 1) < 5e-4
-            assert abs(r["flux_ref_lm"] / t["flux_ref_lm"] - 1) < 1e-12
+            # Ev measured with the reference photometer (noise, dark): Φ_ref within its type A
+            # and F_ref against the twin's noise-free reading
+            print(f"  Φ_ref {r['flux_ref_lm']:.6f} lm (twin {t['flux_ref_lm']:.6f}), F_ref "
+                  f"{r['F_ref']:.6f} (twin {t['F_ref']:.6f})")
+            assert abs(r["flux_ref_lm"] / t["flux_ref_lm"] - 1) < 2e-4
+            assert abs(r["F_ref"] / t["F_ref"] - 1) < 2e-4
     finally:
         lab.close()
 
@@ -67,3 +69,35 @@ def test_absolute_method_takes_ks_from_the_fisheye_camera(tmp_path):
             assert abs(err) < 1e-3
     finally:
         lab.close()
+
+
+def test_the_dry_run_names_the_missing_absolute_records(tmp_path):
+    lab = Lab(tmp_path, scenario="small", seed=3)
+    try:
+        cal = lab.rig.station.calibrations
+        for key in ("external_aperture", "reference_photometer"):
+            cal.pop(key)
+        report = lab.sequencer.validate("absolute", {"duts": ["led_small"]})
+        assert not report.valid
+        messages = " ".join(p.message for p in report.problems)
+        assert "'external_aperture'" in messages and "'reference_photometer'" in messages
+    finally:
+        lab.close()
+
+
+def test_a_station_without_the_reference_photometer_fails_saying_which(tmp_path):
+    lab = Lab(tmp_path, scenario="small", seed=3)
+    inst = lab.rig.station.instruments.pop("reference_photometer")  # the station lacks it
+    try:
+        report = lab.sequencer.validate("absolute", {"duts": ["led_small"]})
+        assert not report.valid
+        assert any(p.parameter == "instruments" and "[instruments.reference_photometer]"
+                   in p.message for p in report.problems), report.problems
+        rid = _submit_absolute(lab, ["led_small"], readings_n=3, readings_bursts=1)
+        run = wait_for(lab.store, rid, ("completed", "failed"), 300)
+        assert run["state"] == "failed"
+        assert "no reference photometer 'reference_photometer'" in run["failure_reason"]
+        assert "[instruments.reference_photometer]" in run["failure_reason"]
+    finally:
+        lab.close()
+        inst.worker.run(inst.driver.close)
