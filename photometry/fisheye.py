@@ -1147,9 +1147,11 @@ class PoseEstimate:
 
 
 def _outline_points(camera_position: FloatArray, geometry: SphereGeometry,
-                    n: int = 720) -> list[FloatArray]:
-    """World points on each occluder's silhouette as the camera sees it: a disc's rim, a rod's
-    two side lines (the axis offset by ± radius across the line of sight)."""
+                    n: int = 720) -> list[tuple[FloatArray, FloatArray]]:
+    """World points on each occluder's silhouette as the camera sees it — a disc's rim, a rod's
+    two side lines (the axis offset by ± radius across the line of sight) — each with the unit
+    vector that leads away from the occluder across its silhouette (in the disc's plane, across
+    the rod's line of sight)."""
     out = []
     for occ in geometry.occluders:
         if isinstance(occ, Disc):
@@ -1160,7 +1162,8 @@ def _outline_points(camera_position: FloatArray, geometry: SphereGeometry,
             e1 /= np.linalg.norm(e1)
             e2 = np.cross(nrm, e1)
             t = np.linspace(0.0, 2 * math.pi, n, endpoint=False)[:, None]
-            out.append(c + occ.radius_m * (np.cos(t) * e1 + np.sin(t) * e2))
+            radial = np.cos(t) * e1 + np.sin(t) * e2
+            out.append((c + occ.radius_m * radial, radial))
         else:
             a = np.asarray(occ.start_m, float)
             b = np.asarray(occ.end_m, float)
@@ -1168,8 +1171,37 @@ def _outline_points(camera_position: FloatArray, geometry: SphereGeometry,
             q = a + s * (b - a)
             side = np.cross(b - a, q - camera_position)
             side /= np.maximum(np.linalg.norm(side, axis=1, keepdims=True), 1e-12)
-            out.append(np.concatenate([q + occ.radius_m * side, q - occ.radius_m * side]))
+            out.append((np.concatenate([q + occ.radius_m * side, q - occ.radius_m * side]),
+                        np.concatenate([side, -side])))
     return out
+
+
+#: how far beyond a silhouette point (pixels) the line of sight must reach the wall for the point
+#: to count: the edge's width in the sharpest edge map
+_BEYOND_PX = (1.0, 2.0, 3.0)
+
+
+def _wall_beyond(camera_position: FloatArray, points: FloatArray, outward: FloatArray,
+                 radius_m: float, step_m: FloatArray) -> FloatArray:
+    """Where the line of sight ``step_m`` beyond each silhouette point (along ``outward``)
+    meets the wall (the far root of |o + t·d| = Rs)."""
+    d = points + step_m[:, None] * outward - camera_position
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    od = d @ camera_position
+    c = float(camera_position @ camera_position) - radius_m ** 2
+    t = -od + np.sqrt(np.maximum(od * od - c, 0.0))
+    return camera_position + t[:, None] * d
+
+
+def _against_the_wall(camera_position: FloatArray, points: FloatArray, outward: FloatArray,
+                      geometry: SphereGeometry, step_m: FloatArray) -> BoolArray:
+    """Whether the line of sight just outside each silhouette point (``step_m`` beyond it,
+    along ``outward``) reaches the wall: only there is the silhouette an edge between the
+    occluder and the wall. Where another occluder lies behind it (a baffle seen against the
+    baffle behind it) the outline is no edge of its own, and the edge next to it in the frame
+    is the other occluder's."""
+    wall = _wall_beyond(camera_position, points, outward, geometry.radius_m, step_m)
+    return ~rays_blocked(camera_position, wall - camera_position, geometry.occluders)
 
 
 def estimate_pose(camera: FisheyeCamera, geometry: SphereGeometry, image: ArrayLike, *,
@@ -1205,32 +1237,54 @@ def estimate_pose(camera: FisheyeCamera, geometry: SphereGeometry, image: ArrayL
         scale = max(float(np.median(mag[mag > 0])) if (mag > 0).any() else 1.0, 1e-12)
         return np.asarray(mag / scale, np.float32)
 
-    pieces = []
-    for pts in _outline_points(camera.position_m, geometry):
-        # an outline point counts where no occluder (its own, shrunk a little) hides it
-        seen = ~rays_blocked(camera.position_m, pts - camera.position_m, geometry.occluders,
-                             inflate_m=-1e-4)
-        pts = pts[seen]
-        for part in np.array_split(pts, blocks):
-            if len(part):
-                pieces.append(part)
-    if not pieces:
-        raise GridCoverageError("no occluder outline is in the camera's view")
+    # a pixel's angle (at the image centre), for "just outside" a silhouette
+    rad_per_px = 1.0 / max(abs(rec["focal_x_px"]), abs(rec["focal_y_px"]))
 
     def cam_at(p: FloatArray) -> FisheyeCamera:
         return camera_from_record({**rec, "pitch_deg": float(p[0]), "roll_deg": float(p[1])})
 
-    def score(p: FloatArray, mag: NDArray[np.float32], pts: FloatArray) -> float:
+    def outline(p: FloatArray) -> list[FloatArray]:
+        # the silhouettes as seen from where pose p puts the camera (pitch and roll move it
+        # along the wall): an outline point counts where no occluder (its own, shrunk a
+        # little) hides it and the wall, not another occluder, lies just beyond it
+        pos = np.asarray(cam_at(p).position_m, float)
+        pieces = []
+        for pts, outward in _outline_points(pos, geometry):
+            px_m = rad_per_px * np.linalg.norm(pts - pos, axis=1)
+            seen = ~rays_blocked(pos, pts - pos, geometry.occluders, inflate_m=-1e-4)
+            for k in _BEYOND_PX:
+                seen &= _against_the_wall(pos, pts, outward, geometry, k * px_m)
+            for part in np.array_split(pts[seen], blocks):
+                if len(part):
+                    pieces.append(part)
+        if not pieces:
+            raise GridCoverageError("no occluder outline is in the camera's view")
+        return pieces
+
+    def score(p: FloatArray, mag: NDArray[np.float32], pts: FloatArray,
+              wts: FloatArray | None = None) -> float:
         pix = cam_at(p).project(pts)
         ok = (np.isfinite(pix[:, 0]) & (pix[:, 0] >= 0) & (pix[:, 0] <= w - 1)
               & (pix[:, 1] >= 0) & (pix[:, 1] <= h - 1))
         if ok.sum() < 10:
             return 0.0
         m = pix[ok].astype(np.float32)
-        vals = cv2.remap(mag, m[:, 0:1], m[:, 1:2], cv2.INTER_LINEAR)
-        return float(vals.mean()) * float(ok.mean())
+        vals = cv2.remap(mag, m[:, 0:1], m[:, 1:2], cv2.INTER_LINEAR).ravel()
+        if wts is None:
+            return float(vals.mean()) * float(ok.mean())
+        return float(vals @ wts[ok] / wts[ok].sum()) * float(ok.mean())
 
-    all_pts = np.concatenate(pieces)
+    def weighted(pieces: list[FloatArray], p: FloatArray, mag: NDArray[np.float32]
+                 ) -> tuple[FloatArray, FloatArray, list[FloatArray]]:
+        # every piece of outline counts by its length, not by its contrast: a piece's points
+        # are weighted by 1 / its mean edge strength at pose p. The contrast of an outline is
+        # the lighting's (a baffle seen against the wall beside the auxiliary lamp's port
+        # stands out twenty times more than one against the far wall), and a short piece of
+        # high contrast would otherwise set the pose alone
+        ws = [np.full(len(q), 1.0 / max(score(p, mag, q), 1.0)) for q in pieces]
+        return np.concatenate(pieces), np.concatenate(ws), ws
+
+    all_pts = np.concatenate(outline(np.array([camera.pitch_deg, camera.roll_deg], float)))
     coarse = edges(max(2.0, 0.006 * min(h, w)))
     grid = np.arange(-search_deg, search_deg + 1e-9, 1.0)
     best = max(((float(a), float(b)) for a in grid for b in grid),
@@ -1238,18 +1292,26 @@ def estimate_pose(camera: FisheyeCamera, geometry: SphereGeometry, image: ArrayL
     sharp = edges(1.2)
     mid = edges(max(1.2, 0.002 * min(h, w)))
 
-    def fit(pts: FloatArray, start: FloatArray) -> FloatArray:
-        r = minimize(lambda p: -score(p, mid, pts), start, method="Nelder-Mead",  # type: ignore[call-overload]
+    def fit(pts: FloatArray, wts: FloatArray, start: FloatArray) -> FloatArray:
+        r = minimize(lambda p: -score(p, mid, pts, wts), start, method="Nelder-Mead",  # type: ignore[call-overload]
                      options={"xatol": 0.01, "fatol": 1e-6, "initial_simplex": [
                          start, start + np.array([0.5, 0.0]), start + np.array([0.0, 0.5])]})
-        r = minimize(lambda p: -score(p, sharp, pts), r.x, method="Nelder-Mead",  # type: ignore[call-overload]
+        r = minimize(lambda p: -score(p, sharp, pts, wts), r.x, method="Nelder-Mead",  # type: ignore[call-overload]
                      options={"xatol": 0.002, "fatol": 1e-7, "initial_simplex": [
                          r.x, r.x + np.array([0.1, 0.0]), r.x + np.array([0.0, 0.1])]})
         return np.asarray(r.x, float)
 
-    sol = fit(all_pts, np.array(best, float))
+    # the outlines from the coarse pose, fitted, then once more from the fitted pose (how
+    # much of each silhouette shows, and a rod's sides, depend on where the camera is)
+    p = np.array(best, float)
+    all_pts, all_w, _ = weighted(outline(p), p, mid)
+    sol = fit(all_pts, all_w, p)
+    pieces = outline(sol)
+    all_pts, all_w, ws = weighted(pieces, sol, mid)
+    sol = fit(all_pts, all_w, sol)
     k = len(pieces)
-    jack = np.array([fit(np.concatenate(pieces[:i] + pieces[i + 1:]), sol) for i in range(k)])
+    jack = np.array([fit(np.concatenate(pieces[:i] + pieces[i + 1:]),
+                         np.concatenate(ws[:i] + ws[i + 1:]), sol) for i in range(k)])
     u = np.sqrt((k - 1) / k * np.sum((jack - jack.mean(axis=0)) ** 2, axis=0))
     pix = cam_at(sol).project(all_pts)
     n_seen = int(np.isfinite(pix[:, 0]).sum())

@@ -560,7 +560,7 @@ def fisheye_pose(ctx: StepContext, n_frames: int, n_dark: int, search_deg: float
     delete-one-feature jackknife). Written into the run's ``camera_intrinsics`` record."""
     from spherelab.photometry import fisheye as fe
 
-    from .fisheye import capture
+    from .fisheye import reference_image
 
     camera = ctx.instruments.camera
     if camera is None:
@@ -575,7 +575,10 @@ def fisheye_pose(ctx: StepContext, n_frames: int, n_dark: int, search_deg: float
     assert rec is not None and geo is not None  # named in `missing` otherwise
     if "Mono16" in camera.pixel_formats:
         camera.set_pixel_format("Mono16")  # an occluder's edge is a step of ~10 % of the wall
-    cap = capture(camera, n_frames=int(n_frames), n_dark=int(n_dark))
+    # the frame is the reference image's scene (the auxiliary lamp alone), exposed as it is: on
+    # its brightest pixel, since the wall beside the lamp's port, lit directly, is a few times
+    # brighter than the rest and saturates at a percentile exposure
+    cap = reference_image(camera, n_frames=int(n_frames), n_dark=int(n_dark))
     est = fe.estimate_pose(fe.camera_from_record(rec), fe.geometry_from_record(geo),
                            cap.image.data, dark=cap.dark.data, search_deg=float(search_deg))
     std = {**(rec.get("std") or {}), "pitch_deg": est.u_pitch_deg, "roll_deg": est.u_roll_deg}
