@@ -1213,9 +1213,14 @@ def estimate_pose(camera: FisheyeCamera, geometry: SphereGeometry, image: ArrayL
     at their silhouettes; the pose is the one that puts the projected silhouettes of the
     geometry (:func:`_outline_points`, with ``camera``'s intrinsics) on the strongest edges of
     the frame: the mean gradient magnitude along them is maximised, first on a coarse grid of
-    ±``search_deg`` with a wide blur, then refined (Nelder–Mead) on the sharp image. The
+    ±``search_deg`` with a wide blur, then refined (Nelder–Mead) on the sharp image. Only the
+    outline points where the wall lies just beyond the silhouette count (not where another
+    occluder is behind it), seen from where the pose puts the camera, and each piece of
+    outline counts by its length, not by its contrast (:func:`_against_the_wall`). The
     uncertainty is the jackknife spread of the fit with one of the outline pieces left out
-    (each occluder's outline in ``blocks`` parts), so it says how well the features agree."""
+    (each occluder's outline in ``blocks`` parts), so it says how well the features agree,
+    with the shift of the fit between the sharp and the wider edge map in quadrature (edges
+    that are no clean steps move with the blur)."""
     from scipy.optimize import minimize
 
     img = np.asarray(image, np.float32)
@@ -1292,14 +1297,16 @@ def estimate_pose(camera: FisheyeCamera, geometry: SphereGeometry, image: ArrayL
     sharp = edges(1.2)
     mid = edges(max(1.2, 0.002 * min(h, w)))
 
-    def fit(pts: FloatArray, wts: FloatArray, start: FloatArray) -> FloatArray:
-        r = minimize(lambda p: -score(p, mid, pts, wts), start, method="Nelder-Mead",  # type: ignore[call-overload]
-                     options={"xatol": 0.01, "fatol": 1e-6, "initial_simplex": [
-                         start, start + np.array([0.5, 0.0]), start + np.array([0.0, 0.5])]})
-        r = minimize(lambda p: -score(p, sharp, pts, wts), r.x, method="Nelder-Mead",  # type: ignore[call-overload]
-                     options={"xatol": 0.002, "fatol": 1e-7, "initial_simplex": [
-                         r.x, r.x + np.array([0.1, 0.0]), r.x + np.array([0.0, 0.1])]})
+    def refine(mag: NDArray[np.float32], pts: FloatArray, wts: FloatArray, start: FloatArray,
+               step: float, xatol: float, fatol: float) -> FloatArray:
+        r = minimize(lambda p: -score(p, mag, pts, wts), start, method="Nelder-Mead",  # type: ignore[call-overload]
+                     options={"xatol": xatol, "fatol": fatol, "initial_simplex": [
+                         start, start + np.array([step, 0.0]), start + np.array([0.0, step])]})
         return np.asarray(r.x, float)
+
+    def fit(pts: FloatArray, wts: FloatArray, start: FloatArray) -> FloatArray:
+        x = refine(mid, pts, wts, start, 0.5, 0.01, 1e-6)
+        return refine(sharp, pts, wts, x, 0.1, 0.002, 1e-7)
 
     # the outlines from the coarse pose, fitted, then once more from the fitted pose (how
     # much of each silhouette shows, and a rod's sides, depend on where the camera is)
@@ -1312,7 +1319,13 @@ def estimate_pose(camera: FisheyeCamera, geometry: SphereGeometry, image: ArrayL
     k = len(pieces)
     jack = np.array([fit(np.concatenate(pieces[:i] + pieces[i + 1:]),
                          np.concatenate(ws[:i] + ws[i + 1:]), sol) for i in range(k)])
-    u = np.sqrt((k - 1) / k * np.sum((jack - jack.mean(axis=0)) ** 2, axis=0))
+    u_jack = np.sqrt((k - 1) / k * np.sum((jack - jack.mean(axis=0)) ** 2, axis=0))
+    # the jackknife sees how the features disagree, not a shift they share: an edge that is no
+    # clean step (a steep light gradient on one side of it, a neighbouring edge, the steps of a
+    # meshed wall's light) has its gradient peak moved by the blur, so the pose fitted on the
+    # wider edge map, as precisely, differs by about that shift; it is added in quadrature
+    u_blur = np.abs(refine(mid, all_pts, all_w, sol, 0.1, 0.002, 1e-7) - sol)
+    u = np.hypot(u_jack, u_blur)
     pix = cam_at(sol).project(all_pts)
     n_seen = int(np.isfinite(pix[:, 0]).sum())
     return PoseEstimate(float(sol[0]), float(sol[1]), float(u[0]), float(u[1]), n_seen,
