@@ -25,7 +25,7 @@ A pixel's ray leaves the camera at p = −Rs·Z and meets the wall at p + s·d, 
 
 What the camera sees (scene ``sphere``), by the camera's ``render`` param (:data:`RENDERS`):
 
-* ``lab`` (default): each pixel's ray either reaches the wall or hits an occluder first (the
+* ``lab``: each pixel's ray either reaches the wall or hits an occluder first (the
   detector-port baffle between the camera and the centre, the lamp-holder plate, its rod:
   :class:`Disc`, :class:`Rod`, exact ray–disc and ray–solid-cylinder tests). The wall luminance
   comes from the lab in one place (:class:`_WallView`): ``L = ρ(P)/π · (I_direct(θ,φ)/Rs² +
@@ -33,7 +33,7 @@ What the camera sees (scene ``sphere``), by the camera's ``render`` param (:data
   be taken away where an occluder shadows it; the lab's own shadow cones apply too, so
   unshadowed pixels equal ``wall_radiance`` (tested). Occluders are BaSO4-coated and lit by
   inter-reflected light only: 0.9·ρ/π·E_ind [reconstructed].
-* ``radiosity``: the image is the radiosity twin's solution seen through the lens
+* ``radiosity`` (default): the image is the radiosity twin's solution seen through the lens
   (:class:`_TwinScene`): the first surface along each ray is a wall cell or a baffle cell of
   the twin (``SphereTwin.first_hit`` from the camera) or the holder plate / rod
   (:func:`holder_objects`, not meshed by the twin); a wall pixel shows ρ(P)/π·(E_dir(P) +
@@ -626,8 +626,9 @@ class FisheyeCameraSim:
 
     ``lens``/``mount`` the camera as built (default :func:`as_built_lens`); ``render`` how the
     ``sphere`` scene is formed (:data:`RENDERS`; the scenario's camera param ``render``,
-    default ``lab``); ``objects`` the occluders (default :func:`occluders` of the lab's sphere
-    for ``lab``, :func:`holder_objects` beside the twin's own baffles for ``radiosity``)."""
+    default ``radiosity``); ``objects`` the occluders (default :func:`occluders` of the lab's
+    sphere for ``lab``, :func:`holder_objects` beside the twin's own baffles for
+    ``radiosity``)."""
 
     def __init__(self, lab: Any, *, name: str = "fisheye", lens: Lens | None = None,
                  mount: Mount | None = None, sensor: SensorModel | None = None,
@@ -635,7 +636,7 @@ class FisheyeCameraSim:
                  serial: str = "FSH-0001", params: dict[str, Any] | None = None,
                  render: str | None = None) -> None:
         self.lab = lab
-        mode = render if render is not None else str((params or {}).get("render", "lab"))
+        mode = render if render is not None else str((params or {}).get("render", "radiosity"))
         if mode not in RENDERS:
             raise ValueError(f"camera render {mode!r} is not one of {RENDERS}")
         self.render_mode = mode

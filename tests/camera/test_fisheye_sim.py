@@ -83,7 +83,11 @@ def test_sim_camera_wire_controls_and_metadata(rig):
 
 
 def test_sim_image_follows_the_lab_and_matches_wall_radiance(rig):
-    lab, clock, sim, _cam = rig
+    lab, clock, _sim, _cam = rig
+    # the ``lab`` render: its wall pixels are the lab's wall radiance (the default ``radiosity``
+    # render is checked against the twin in test_radiosity_render.py)
+    sim = FisheyeCameraSim(lab, sensor=SensorModel(width=SIZE, height=SIZE), seed=7,
+                           render="lab")
     dark_lum = sim.sphere_luminance()
     assert not dark_lum.any()  # nothing lit: a black sphere
     lab.mount("led_omni")

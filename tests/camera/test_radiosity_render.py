@@ -178,7 +178,9 @@ def test_radiosity_camera_is_served_and_chosen_by_its_param():
     lab = VirtualLab.from_scenario("default", clock=clock, seed=3)
     sim = build_camera(lab, "fisheye", {"render": "radiosity", "width": 128, "height": 128})
     assert sim.render_mode == "radiosity"
-    assert build_camera(lab, "fisheye", {"width": 64, "height": 64}).render_mode == "lab"
+    assert build_camera(lab, "fisheye", {"width": 64, "height": 64}).render_mode == "radiosity"
+    assert build_camera(lab, "fisheye", {"render": "lab", "width": 64,
+                                         "height": 64}).render_mode == "lab"
     with pytest.raises(ValueError, match="render 'raytrace' is not one of"):
         build_camera(lab, "fisheye", {"render": "raytrace", "width": 64, "height": 64})
     url, close = serve(sim)  # warms the tables up beside the server
