@@ -557,7 +557,8 @@ def fisheye_pose(ctx: StepContext, n_frames: int, n_dark: int, search_deg: float
     sphere lit by the auxiliary lamp, and the pose that puts the silhouettes of the declared
     ``sphere_geometry`` (baffles, lamp holder) on the frame's edges with the intrinsics the
     geometric half just fitted (``photometry.fisheye.estimate_pose``; uncertainties by a
-    delete-one-feature jackknife). Written into the run's ``camera_intrinsics`` record."""
+    delete-one-feature jackknife, with the fit's shift between two edge maps of different
+    blur). Written into the run's ``camera_intrinsics`` record."""
     from spherelab.photometry import fisheye as fe
 
     from .fisheye import reference_image
@@ -585,7 +586,8 @@ def fisheye_pose(ctx: StepContext, n_frames: int, n_dark: int, search_deg: float
     prov = {**(rec.get("provenance") or {}),
             "pitch_roll": f"fitted to the edges of {est.edge_points} silhouette points of the "
                           "sphere_geometry occluders in an in-place frame (auxiliary lamp); "
-                          "uncertainties from a delete-one-feature jackknife"}
+                          "uncertainties from a delete-one-feature jackknife and the fit's "
+                          "shift between a sharp and a wider edge map"}
     ctx.calibrations[name] = {**rec, "pitch_deg": est.pitch_deg, "roll_deg": est.roll_deg,
                               "u_pitch_deg": est.u_pitch_deg, "u_roll_deg": est.u_roll_deg,
                               "std": std, "provenance": prov}
