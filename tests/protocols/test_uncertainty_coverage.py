@@ -1,28 +1,42 @@
 """The uncertainty budget covers the truth when the calibrations are wrong as a lab's are.
 
-50 seeded runs of the math path: the virtual lab's photometer readings (its noise, the DUT's
-thermal drift, stabilised by the shipped rule: 60 s interval, 15 min window, 0.5 % spread)
-and, per run, every calibration record redrawn within the uncertainty it states — the SRDF
-per cell, s_rel and T_rel and the certified spectrum with smooth (wavelength-correlated)
-errors, the certified flux, the standard lamp's and the DUT's goniometric distributions per
-cell, and the spectroradiometer's DUT spectrum (smooth error + a wavelength-scale shift).
-The redrawn errors use a *different* smooth-error model (Gaussian-smoothed white noise) from
-the budget's basis functions, so the test is not the budget checking itself.
+Two levels, every calibration record redrawn per seeded run within the uncertainty it states
+(``coverage_kit.redrawn``: the SRDF per cell, s_rel and T_rel and the certified spectrum with
+smooth, wavelength-correlated errors, the certified flux, the standard lamp's distribution,
+the spectroradiometer's certificate and — for the whole runs — the camera's intrinsics and
+flat field); the redrawn errors use a different smooth-error model from the budget's basis
+functions, so the test is not the budget checking itself.
 
-Stated plainly: this runs at the protocol level (``compute.factors`` and
-``compute.substitution_budget``, the functions the result step calls), with the DUT's spectrum
-given as a spectroradiometer record rather than measured through the simulated
-spectroradiometer, and with ks from a goniometric distribution record, not the fisheye step
-(whose camera intrinsics are therefore not redrawn here). The standard lamp ages while the 50
-runs burn it (~2e-4/h); the test compares with what the aged lamp truly gives, because a
-lab re-certifies on the burn-hour limit that the daemon enforces.
+* Whole runs (``test_protocol_runs_*``): the shipped ``dut`` protocol with its defaults
+  (stabilisation rule, warm-ups, readings) through the real sequencer, drivers and
+  transports against the virtual lab, its lamps warming and drifting as they do: the DUT's
+  spectrum measured by the ``spectrum`` step through the simulated spectroradiometer
+  (calibrated against the standard lamp's redrawn certificate spectrum), ks from the fisheye
+  step with a small camera (128 px) whose ``camera_intrinsics`` record is off by a draw of
+  the uncertainties it states, u(ks) from the pipeline's own Monte Carlo. The suite runs one
+  seed per DUT; ``-m slow`` runs the 50.
+* The math path (``test_budget_covers_truth_with_every_calibration_redrawn``): 50 seeds of
+  the functions the result step calls (``compute.factors``, ``compute.substitution_budget``)
+  on the virtual lab's photometer readings, with the DUT's spectrum given as a
+  spectroradiometer record and ks from a goniometric distribution record (redrawn per cell).
+
+The standard lamp ages while the runs burn it (~2e-4/h); the tests compare with what the aged
+lamp truly gives, because a lab re-certifies on the burn-hour limit that the daemon enforces.
 """
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
+import pytest
+from coverage_kit import (
+    U_SPECTRO,
+    U_WAVELENGTH_NM,
+    CoverageLab,
+    redrawn,
+    smooth,
+    summary,
+    table,
+)
 
 from spherelab.photometry import substitution_flux
 from spherelab.protocols import compute
@@ -31,14 +45,46 @@ from spherelab.simulators.lab import VirtualLab
 from spherelab.simulators.truth import calibration_records
 
 DUT = "led_omni"
-U_SRDF = 0.002  # per cell, of a mean-normalised SRDF
-U_S_REL = 0.005
-U_T_REL = 0.003
-U_CERT_SPECTRUM = 0.01
-U_CERT_FLUX_K2 = 0.005  # the certificate's expanded uncertainty, k = 2
-U_GONIO = 0.01  # per cell, goniometric distributions
-U_SPECTRO = 0.005
-U_WAVELENGTH_NM = 0.3
+DUTS = ("led_omni", "led_panel", "led_spot", "led_filament")
+
+
+def _protocol_runs(tmp_path, seeds) -> list:
+    lab = CoverageLab(tmp_path, camera_px=128)
+    try:
+        return [lab.run(seed, DUTS[seed % len(DUTS)]) for seed in seeds]
+    finally:
+        lab.close()
+
+
+def _common_checks(outcomes) -> dict:
+    s = summary(outcomes)
+    print("\n" + table(s))
+    for o in outcomes:
+        assert o.ks_source == "fisheye", o
+    # U's two evaluations agree (GUM S1 beside the first-order budget)
+    assert s["mc_disagrees"] == 0
+    # u(ks) from the fisheye pipeline's Monte Carlo covers the fisheye ks's own error
+    assert s["ks_z_rms"] < 1.5, s
+    return s
+
+
+def test_protocol_runs_cover_truth_one_seed_per_dut(tmp_path):
+    """The suite's share of the whole-run coverage: one seeded run per DUT (cheap enough
+    for every run of the suite; at 95 % coverage, one of four may miss)."""
+    outcomes = _protocol_runs(tmp_path, range(len(DUTS)))
+    s = _common_checks(outcomes)
+    assert s["covered"] >= len(DUTS) - 1, s
+    # no run is far outside: an under-stated component shows as an error of several u_c
+    assert max(abs(o.error_rel) / (o.U_k2_lm / 2 / o.true_lm) for o in outcomes) < 3.0
+
+
+@pytest.mark.slow
+def test_protocol_runs_cover_truth_in_45_to_49_of_50(tmp_path):
+    outcomes = _protocol_runs(tmp_path, range(50))
+    s = _common_checks(outcomes)
+    assert s["covered"] >= 45, s
+    # U is not inflated: u_c is of the size of the errors it claims to cover
+    assert 0.6 < 1 / s["z_rms"] < 1.6, s
 
 
 def _ramp(lab, channel, target_a, volts):
@@ -76,51 +122,6 @@ def _stabilise(lab, interval_s=60.0, window_s=900.0, limit_rel=0.005):
                 return spread
 
 
-def _smooth(rng, wl, u, corr_nm=60.0):
-    """Gaussian-smoothed white noise scaled to standard deviation u (not the budget's model)."""
-    step = float(wl[1] - wl[0])
-    white = rng.standard_normal(wl.size + 200)
-    x = np.arange(-100, 101) * step
-    kernel = np.exp(-0.5 * (x / corr_nm) ** 2)
-    smooth = np.convolve(white, kernel, mode="same")[100:-100]
-    return u * smooth / math.sqrt(float(np.sum(kernel**2)))
-
-
-def _redrawn(truth, rng, wl):
-    """The lab's records as a lab would have them: each redrawn within its stated u."""
-    rec = {k: dict(v) for k, v in truth.items()}
-    srdf = np.asarray(rec["srdf"]["srdf"])
-    rec["srdf"]["srdf"] = (srdf + U_SRDF * rng.standard_normal(srdf.shape)).tolist()
-    rec["srdf"]["u_srdf"] = U_SRDF
-    rec["srdf"]["u_srdf_resolution_deg"] = 1.0  # redrawn per cell of the record's grid
-    s = np.asarray(rec["photometer_s_rel"]["s_rel"])
-    rec["photometer_s_rel"]["s_rel"] = (s * (1 + _smooth(rng, wl, U_S_REL))).tolist()
-    rec["photometer_s_rel"]["u_s_rel"] = U_S_REL
-    t = np.asarray(rec["sphere_t_rel"]["t_rel"])
-    rec["sphere_t_rel"]["t_rel"] = (t * (1 + _smooth(rng, wl, U_T_REL))).tolist()
-    rec["sphere_t_rel"]["u_t_rel"] = U_T_REL
-    cert = rec["standard_lamp.std_1"]
-    cert["certified_flux_lm"] = float(cert["certified_flux_lm"]) * (
-        1 + U_CERT_FLUX_K2 / 2 * rng.standard_normal())
-    cert["expanded_uncertainty_rel"] = U_CERT_FLUX_K2
-    cert["coverage_factor"] = 2.0
-    spec = np.asarray(cert["relative_spectrum"])
-    cert["relative_spectrum"] = (spec * (1 + _smooth(rng, wl, U_CERT_SPECTRUM))).tolist()
-    cert["u_relative_spectrum_rel"] = U_CERT_SPECTRUM
-    i_std = np.asarray(cert["relative_intensity"])
-    cert["relative_intensity"] = (i_std * (1 + U_GONIO / 2 * rng.standard_normal(
-        i_std.shape))).tolist()
-    cert["u_relative_intensity_rel"] = U_GONIO / 2
-    dist = rec[f"distribution.{DUT}"]
-    i_dut = np.asarray(dist["relative_intensity"])
-    dist["relative_intensity"] = i_dut * (1 + U_GONIO * rng.standard_normal(i_dut.shape))
-    dist["u_relative_intensity_rel"] = U_GONIO
-    for name, r in rec.items():
-        if r.get("kind") == "spectrometer_certificate":
-            rec[name] = {**r, "u_relative_rel": U_SPECTRO, "u_wavelength_nm": U_WAVELENGTH_NM}
-    return rec
-
-
 def test_budget_covers_truth_with_every_calibration_redrawn():
     lab = VirtualLab.from_scenario("default", clock=ManualClock(), seed=0)
     truth = calibration_records(lab)
@@ -134,7 +135,7 @@ def test_budget_covers_truth_with_every_calibration_redrawn():
     covered, errors, us, mc_flags, shares = 0, [], [], 0, []
     for seed in range(50):
         rng = np.random.default_rng(1000 + seed)
-        records = _redrawn(truth, rng, wl)
+        records = redrawn(truth, rng, duts=(DUT,))
         lab._rng = np.random.default_rng(seed)
         lab.mount(None)
         state = {"dark": {"photometer_a": float(np.mean(_burst(lab, 20)))}}
@@ -158,7 +159,7 @@ def test_budget_covers_truth_with_every_calibration_redrawn():
         true_flux = lab.lamp(DUT).flux_lm(lab.clock.now())
         # the spectroradiometer's view of the DUT: a smooth error and a wavelength shift
         shift = U_WAVELENGTH_NM * rng.standard_normal()
-        measured = np.interp(wl - shift, wl, true_spectrum) * (1 + _smooth(rng, wl, U_SPECTRO))
+        measured = np.interp(wl - shift, wl, true_spectrum) * (1 + smooth(rng, wl, U_SPECTRO))
         state["duts"] = {DUT: {"readings_a": readings, "stabilisation": {
             "final_spread_rel": spread},
             "relative_spectrum": {"wavelength_nm": wl.tolist(), "values": measured.tolist()},
