@@ -188,6 +188,8 @@ class RunOutcome:
     # each factor's error against the twin's truth (relative), for telling which component's
     # u is under- or over-stated; "photometer ratio" is what the factors leave of the error
     parts: dict[str, float] = field(default_factory=dict)
+    ks_sources: dict[str, float] = field(default_factory=dict)  # u(ks)'s terms, relative
+    ratio_correlation_rel2: float = 0.0  # the budget's correlation terms within the ratio
 
     @property
     def ks_z(self) -> float:
@@ -252,7 +254,12 @@ class CoverageLab:
             shares={c["name"]: c["share_percent"] for c in u["components"]},
             ks_source=result["ks_source"], ks=float(result["ks"]),
             ks_true=float(self.kit.rig.truth["duts"][dut]["vs"][standard]["ks"]),
-            u_rel={c["name"]: c["u_relative"] for c in u["components"]})
+            u_rel={c["name"]: c["u_relative"] for c in u["components"]},
+            ratio_correlation_rel2=sum(
+                c["term_lm2"] for c in u["correlations"]
+                if {c["a"], c["b"]} <= set(RATIO_COMPONENTS)) / result["flux_lm"] ** 2,
+            ks_sources={x["name"]: x["u_relative"] for c in u["components"]
+                        if c["name"] == "ks" for x in c.get("sources", ())})
 
 
 def _window(rows: list[dict[str, Any]], quantity: str, lead_s: float = 10.0
@@ -279,6 +286,10 @@ def summary(outcomes: list[RunOutcome]) -> dict[str, Any]:
             "mc_U_k2_rel": float(np.mean([o.mc_U_k2_lm / o.true_lm for o in mine])),
             "shares": {n: float(np.mean([o.shares.get(n, 0.0) for o in mine])) for n in names},
             "ks_z_rms": float(np.sqrt(np.mean([o.ks_z**2 for o in mine]))),
+            "ks_error_rms": float(np.sqrt(np.mean([o.parts["ks"] ** 2 for o in mine]))),
+            "u_ks": float(np.mean([o.u_rel["ks"] for o in mine])),
+            "ks_sources": {n: float(np.mean([o.ks_sources.get(n, 0.0) for o in mine]))
+                           for n in mine[0].ks_sources},
         }
     return {"runs": len(outcomes), "covered": sum(o.covered for o in outcomes),
             "rms_error_rel": float(np.sqrt(np.mean(errors**2))),
@@ -304,6 +315,11 @@ def table(s: Mapping[str, Any]) -> str:
         lines.append(f"{dut:<13} {d['runs']:>4} {d['covered']:>4} {100 * d['U_k2_rel']:>7.4f} "
                      f"{100 * d['mc_U_k2_rel']:>7.4f} {d['ks_z_rms']:>5.2f} "
                      + " ".join(f"{d['shares'].get(n, 0.0):>10.1f}" for n in names))
+    lines.append("u(ks) from the fisheye pipeline's Monte Carlo (relative, mean over the runs):")
+    for dut, d in s["per_dut"].items():
+        lines.append(f"  {dut:<13} rms ks error {100 * d['ks_error_rms']:.4f} %, u(ks) "
+                     f"{100 * d['u_ks']:.4f} %: " + ", ".join(
+                         f"{n} {100 * v:.4f} %" for n, v in d["ks_sources"].items()))
     return "\n".join(lines)
 
 
@@ -313,12 +329,13 @@ RATIO_COMPONENTS = ("i_dut", "i_std", "stabilisation drift", "photometer non-lin
 def component_z(outcomes: list[RunOutcome]) -> dict[str, float]:
     """Per component, the rms over the runs of its error against the twin's truth divided by
     the u the budget states for it (about 1 when the u is right; the photometer ratio against
-    its components' combined u, the i_DUT/i_std gain correlation ignored)."""
+    its components' combined u with the budget's correlation terms)."""
     out = {}
     for name in ("flux_std", "ks", "F", "alpha_v"):
         out[name] = float(np.sqrt(np.mean([(o.parts[name] / o.u_rel[name]) ** 2
                                            for o in outcomes])))
     out["photometer ratio"] = float(np.sqrt(np.mean([
         (o.parts["photometer ratio"] / math.sqrt(sum(
-            o.u_rel.get(n, 0.0) ** 2 for n in RATIO_COMPONENTS))) ** 2 for o in outcomes])))
+            o.u_rel.get(n, 0.0) ** 2 for n in RATIO_COMPONENTS) + o.ratio_correlation_rel2)
+         ) ** 2 for o in outcomes])))
     return out

@@ -7,14 +7,14 @@ the spectroradiometer's certificate and — for the whole runs — the camera's 
 flat field); the redrawn errors use a different smooth-error model from the budget's basis
 functions, so the test is not the budget checking itself.
 
-* Whole runs (``test_protocol_runs_*``): the shipped ``dut`` protocol with its defaults
+* Whole runs (``test_protocol_runs_cover_truth``): the shipped ``dut`` protocol with its defaults
   (stabilisation rule, warm-ups, readings) through the real sequencer, drivers and
   transports against the virtual lab, its lamps warming and drifting as they do: the DUT's
   spectrum measured by the ``spectrum`` step through the simulated spectroradiometer
   (calibrated against the standard lamp's redrawn certificate spectrum), ks from the fisheye
   step with a small camera (128 px) whose ``camera_intrinsics`` record is off by a draw of
   the uncertainties it states, u(ks) from the pipeline's own Monte Carlo. The suite runs one
-  seed per DUT; ``-m slow`` runs the 50.
+  seed per DUT; ``SPHERELAB_COVERAGE_RUNS=50`` runs the 50 (the 45–49 check).
 * The math path (``test_budget_covers_truth_with_every_calibration_redrawn``): 50 seeds of
   the functions the result step calls (``compute.factors``, ``compute.substitution_budget``)
   on the virtual lab's photometer readings, with the DUT's spectrum given as a
@@ -26,8 +26,9 @@ lamp truly gives, because a lab re-certifies on the burn-hour limit that the dae
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
-import pytest
 from coverage_kit import (
     U_SPECTRO,
     U_WAVELENGTH_NM,
@@ -68,23 +69,23 @@ def _common_checks(outcomes) -> dict:
     return s
 
 
-def test_protocol_runs_cover_truth_one_seed_per_dut(tmp_path):
-    """The suite's share of the whole-run coverage: one seeded run per DUT (cheap enough
-    for every run of the suite; at 95 % coverage, one of four may miss)."""
-    outcomes = _protocol_runs(tmp_path, range(len(DUTS)))
+def test_protocol_runs_cover_truth(tmp_path):
+    """Whole runs, every calibration redrawn: U(k = 2) covers the truth. The suite runs one
+    seed per DUT (at 95 % coverage, one of four may miss); ``SPHERELAB_COVERAGE_RUNS=50``
+    runs the 50 (~10 min of one worker) and then asks at least 45 of them covered and
+    that U is not inflated."""
+    n = int(os.environ.get("SPHERELAB_COVERAGE_RUNS", len(DUTS)))
+    outcomes = _protocol_runs(tmp_path, range(n))
     s = _common_checks(outcomes)
-    assert s["covered"] >= len(DUTS) - 1, s
     # no run is far outside: an under-stated component shows as an error of several u_c
     assert max(abs(o.error_rel) / (o.U_k2_lm / 2 / o.true_lm) for o in outcomes) < 3.0
-
-
-@pytest.mark.slow
-def test_protocol_runs_cover_truth_in_45_to_49_of_50(tmp_path):
-    outcomes = _protocol_runs(tmp_path, range(50))
-    s = _common_checks(outcomes)
-    assert s["covered"] >= 45, s
-    # U is not inflated: u_c is of the size of the errors it claims to cover
-    assert 0.6 < 1 / s["z_rms"] < 1.6, s
+    if n < 20:
+        assert s["covered"] >= n - 1, s
+    else:
+        assert s["covered"] >= 0.9 * n, s
+        # U is not inflated (all 50 covered may be chance; this is not): u_c is of the size
+        # of the errors it claims to cover
+        assert 0.6 < 1 / s["z_rms"] < 1.6, s
 
 
 def _ramp(lab, channel, target_a, volts):
