@@ -194,7 +194,7 @@ class RunOutcome:
     @property
     def ks_z(self) -> float:
         """The fisheye ks's error over the u(ks) its budget states."""
-        return (self.ks / self.ks_true - 1.0) / self.u_rel["ks"]
+        return _z(self.ks / self.ks_true - 1.0, self.u_rel["ks"])
 
     @property
     def error_rel(self) -> float:
@@ -332,10 +332,15 @@ def component_z(outcomes: list[RunOutcome]) -> dict[str, float]:
     its components' combined u with the budget's correlation terms)."""
     out = {}
     for name in ("flux_std", "ks", "F", "alpha_v"):
-        out[name] = float(np.sqrt(np.mean([(o.parts[name] / o.u_rel[name]) ** 2
+        out[name] = float(np.sqrt(np.mean([_z(o.parts[name], o.u_rel[name]) ** 2
                                            for o in outcomes])))
     out["photometer ratio"] = float(np.sqrt(np.mean([
-        (o.parts["photometer ratio"] / math.sqrt(sum(
-            o.u_rel.get(n, 0.0) ** 2 for n in RATIO_COMPONENTS) + o.ratio_correlation_rel2)
-         ) ** 2 for o in outcomes])))
+        _z(o.parts["photometer ratio"], math.sqrt(max(0.0, sum(
+            o.u_rel.get(n, 0.0) ** 2 for n in RATIO_COMPONENTS) + o.ratio_correlation_rel2))
+           ) ** 2 for o in outcomes])))
     return out
+
+
+def _z(error: float, u: float) -> float:
+    """An error in units of its stated u (infinite when the budget states none)."""
+    return error / u if u > 0 else (math.inf if error else 0.0)
