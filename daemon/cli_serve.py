@@ -23,17 +23,26 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import dataclasses
+import errno
 import logging
 import os
+import shutil
 import signal
 import socket
 import sys
+import tempfile
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8470
+# how long the API front (its own process, decision 0017) may take to serve
+FRONT_START_S = 120.0
+# a port the daemon just lost to a kill -9 is held by its front for a moment more
+BIND_RETRY_S = 3.0
 log = logging.getLogger("spherelab.serve")
 
 
@@ -128,7 +137,11 @@ class StopSignals:
 
 
 def _make_server(config: Any, service: Any, app: Any, notify: SdNotify,
-                 stops: StopSignals | None = None) -> Any:
+                 stops: StopSignals | None = None, front: Any = None,
+                 clock: list[float] | None = None) -> Any:
+    """The daemon's uvicorn server.  With ``front`` (:class:`~.front.Front`) it serves on its
+    internal socket, lets the front serve once that listens, and is ready (``READY=1``) when
+    the front is; a stop signal stops the front at once (the port stops taking connections)."""
     import uvicorn
 
     stops = stops if stops is not None else StopSignals(notify)
@@ -143,6 +156,8 @@ def _make_server(config: Any, service: Any, app: Any, notify: SdNotify,
             # while uvicorn drains its connections.
             first = not stops.requested
             stops.request(sig)
+            if front is not None:
+                front.stop()
             if not first and sig == signal.SIGINT:
                 self.force_exit = True  # stop waiting for HTTP clients; the ramp still runs
             self.should_exit = True
@@ -155,6 +170,14 @@ def _make_server(config: Any, service: Any, app: Any, notify: SdNotify,
                 self.should_exit = True
             if self.should_exit:
                 return
+            if front is not None:
+                front.serve(clock or [1.0, 0.0])
+                if not await asyncio.to_thread(front.wait_ready, FRONT_START_S):
+                    if not stops.requested:
+                        log.error("the API front did not come up within %g s%s; stopping",
+                                  FRONT_START_S, f" ({front.failed})" if front.failed else "")
+                    self.should_exit = True
+                    return
             notify.send("READY=1\nSTATUS=serving")
             if notify.watchdog_s:
                 self.watchdog_task = asyncio.create_task(self._watchdog(notify.watchdog_s / 2))
@@ -162,7 +185,9 @@ def _make_server(config: Any, service: Any, app: Any, notify: SdNotify,
         async def _watchdog(self, interval_s: float) -> None:
             # runs on the app's loop: if the loop is stuck, no ping goes out
             while not self.should_exit:
-                if service.alive():
+                if front is not None and not front.alive():
+                    log.warning("the API front is not running; withholding watchdog ping")
+                elif service.alive():
                     notify.send("WATCHDOG=1")
                 else:
                     log.error("run service reports not alive; withholding watchdog ping")
@@ -172,6 +197,8 @@ def _make_server(config: Any, service: Any, app: Any, notify: SdNotify,
             if not stops.requested:  # stopped without a signal (uvicorn's own exit)
                 notify.send("STOPPING=1\nSTATUS=stopping: ramping lamps down")
             service.stop_accepting()  # new submissions get 503 while we drain
+            if front is not None:
+                front.stop()
             app.state.hub.close()  # SSE streams end, so draining does not wait for them
             if self.watchdog_task is not None:
                 self.watchdog_task.cancel()
@@ -218,16 +245,48 @@ def _extend_timeout(notify: SdNotify) -> Any:
     return extend
 
 
+def _bind_public(host: str, port: int) -> list[socket.socket]:
+    from .front import bind_public
+
+    end = time.monotonic() + BIND_RETRY_S
+    while True:
+        try:
+            return bind_public(host, port)
+        except OSError as exc:
+            if exc.errno != errno.EADDRINUSE or time.monotonic() > end:
+                raise
+            time.sleep(0.1)
+
+
+def _observe(metrics: dict[str, Any], batch: list[list[Any]]) -> None:
+    """The requests the API front answered, into the daemon's request metrics."""
+    app = metrics.get("app")
+    if app is None:
+        return
+    requests_total, latency = app.state.http_metrics
+    for method, route, status, seconds in batch:
+        requests_total.labels(method, route, status).inc()
+        latency.labels(route).observe(seconds)
+
+
+def _front_failed(metrics: dict[str, Any]) -> None:
+    # the API is unreachable: stop as on SIGTERM (lamps ramp down), exit 1 so systemd restarts
+    metrics["front_failed"] = True
+    server = metrics.get("server")
+    if server is not None:
+        server.should_exit = True
+
+
 def _serve(args: argparse.Namespace, notify: SdNotify, stops: StopSignals) -> int:
-    import uvicorn
+    # what the API front runs is imported before it is forked (it then imports nothing)
+    import uvicorn  # noqa: F401
     from sqlalchemy.exc import SQLAlchemyError
 
-    from .api import ApiSettings, StorageRunService, create_app
-    from .api.app import RunningStationDevices
+    from .api import create_app  # noqa: F401
     from .config import StationConfigError, check_station
-    from .redact import install_log_redaction, mask_secrets
-    from .storage import InvalidValue, StationInUse, open_store
-    from .storage.repository import StationLease
+    from .front import Front
+    from .redact import mask_secrets
+    from .storage import InvalidValue, open_store
 
     station, problems = check_station(args.station)
     if problems or station is None:
@@ -253,6 +312,37 @@ def _serve(args: argparse.Namespace, notify: SdNotify, stops: StopSignals) -> in
         print(f"spherelab serve: cannot open the database: {mask_secrets(str(exc))}",
               file=sys.stderr)
         return 1
+    # the public port, bound here and served by the API front, a process of its own (decision
+    # 0017): forked now, with the application imported and before any thread runs
+    try:
+        listeners = _bind_public(args.host, args.port)
+    except OSError as exc:
+        print(f"spherelab serve: cannot listen on {args.host}:{args.port}: {exc}",
+              file=sys.stderr)
+        store.engine.dispose()
+        return 1
+    metrics: dict[str, Any] = {}
+    front = Front(listeners, observe=lambda batch: _observe(metrics, batch),
+                  on_failed=lambda why: _front_failed(metrics))
+    front.fork()
+    try:
+        return _serve_with_front(args, notify, stops, station, station_id, store, front,
+                                 metrics)
+    finally:
+        front.join()
+
+
+def _serve_with_front(args: argparse.Namespace, notify: SdNotify, stops: StopSignals,
+                      station: Any, station_id: str, store: Any, front: Any,
+                      metrics: dict[str, Any]) -> int:
+    import uvicorn
+
+    from .api import ApiSettings, StorageRunService, create_app
+    from .api.app import RunningStationDevices
+    from .redact import install_log_redaction, mask_secrets
+    from .storage import StationInUse
+    from .storage.repository import StationLease
+
     # the lease before anything touches a run: reconciliation interrupts this station's runs
     holder: dict[str, Any] = {}
     lease = StationLease(store, heartbeat_s=station.heartbeat_s,
@@ -264,15 +354,29 @@ def _serve(args: argparse.Namespace, notify: SdNotify, stops: StopSignals) -> in
         store.engine.dispose()
         return 1
     log.info("station %r: lease taken (heartbeat every %g s)", station_id, station.heartbeat_s)
+    internal = Path(tempfile.mkdtemp(prefix="spherelab-api-"))  # mode 0700: ours alone
+    settings = ApiSettings.from_station(station)
+    front.start({
+        "db_url": store.engine.url.render_as_string(hide_password=False),
+        "files_dir": str(store.files.root),
+        "station_id": store.station,
+        "settings": dataclasses.asdict(settings),
+        "upstream": str(internal / "api.sock"),
+        "host": args.host,
+        "port": args.port,
+    })
     try:
         executor, catalogue, running = _load_sequencer(station)
     except Exception as exc:  # an instrument that does not answer: say which, let systemd retry
         print(f"spherelab serve: cannot start the sequencer: {mask_secrets(str(exc))}",
               file=sys.stderr)
+        front.join()
+        shutil.rmtree(internal, ignore_errors=True)
         lease.stop()
         store.engine.dispose()
         return 1
     holder["executor"] = executor
+    executor.on_progress = front.publish  # the live progress GET /runs/{id} shows, there
     executor.on_ramp = _extend_timeout(notify)  # reconciliation and stop ramps
     stops.executor = executor
     # the sequencer's reconcile (on attach) settles runs left in flight: it may keep a
@@ -285,12 +389,12 @@ def _serve(args: argparse.Namespace, notify: SdNotify, stops: StopSignals) -> in
         station,
         run_service=service,
         devices=devices,
-        settings=ApiSettings.from_station(station),
+        settings=settings,
     )
+    metrics["app"] = app
     config = uvicorn.Config(
         app,
-        host=args.host,
-        port=args.port,
+        uds=front.config["upstream"],
         log_level="info",
         lifespan="on",
         timeout_graceful_shutdown=10,
@@ -299,7 +403,11 @@ def _serve(args: argparse.Namespace, notify: SdNotify, stops: StopSignals) -> in
     )
     for name in ("uvicorn", "uvicorn.error", "uvicorn.access"):  # uvicorn's own handlers
         install_log_redaction(logging.getLogger(name))
-    server = _make_server(config, service, app, notify, stops)
+    clock = getattr(running, "clock", None)
+    server = _make_server(config, service, app, notify, stops, front,
+                          [float(getattr(clock, "time_scale", 1.0)),
+                           float(getattr(clock, "epoch_unix", 0.0))])
+    metrics["server"] = server
     if stops.requested:
         log.info("stopped during start-up (%s); not serving", stops.received[0])
         started = True
@@ -311,10 +419,13 @@ def _serve(args: argparse.Namespace, notify: SdNotify, stops: StopSignals) -> in
             flush=True,
         )
         server.run()
-        started = bool(server.started)
+        started = bool(server.started) and not metrics.get("front_failed")
+    front.stop()  # stopped without a signal: the port goes with the loop, as it always did
     # the loop is gone: the sequencer ramps every lit lamp down (as long as that takes) and
     # finishes the journal; only then are the drivers and their workers closed
     service.shutdown(timeout_s=30.0)
+    front.join()
+    shutil.rmtree(internal, ignore_errors=True)
     if running is not None:
         # closing drivers talks to the instruments; one that is gone may retry for long, and
         # systemd's TimeoutStopSec must not be spent on it: bounded, the journal is done

@@ -183,6 +183,9 @@ class Sequencer:
         self._contexts: dict[str, StepContext] = {}
         # run id -> (calls, their estimates, running index, lab time it started)
         self._progress: dict[str, tuple[list[StepCall], list[float], int, float]] = {}
+        # told each change of that progress (run id, the entry or None when the run ends): the
+        # daemon's API front computes the live figures in its own process (decision 0017)
+        self.on_progress: Callable[[str, tuple[Any, ...] | None], None] | None = None
         self._wake = threading.Condition()
         self.reconciled: list[dict[str, Any]] = []
         self.stop_reason = "the daemon shut down"
@@ -233,6 +236,13 @@ class Sequencer:
         calls, estimates, index, started = got
         return run_progress.progress(calls, estimates, index,
                                      self.station.clock.now() - started)
+
+    def _told_progress(self, run_id: str) -> None:
+        if self.on_progress is not None:
+            try:
+                self.on_progress(run_id, self._progress.get(run_id))
+            except Exception:  # the API's view, never the run's business
+                log.exception("on_progress failed for run %s", run_id)
 
     @property
     def current(self) -> str | None:
@@ -680,6 +690,7 @@ class Sequencer:
                 ctx.step_name = call.id
                 now = self.station.clock.now()
                 self._progress[run_id] = (calls, estimates, call.index, now)
+                self._told_progress(run_id)
                 store.step_started(
                     run_id,
                     call.index,
@@ -737,7 +748,8 @@ class Sequencer:
                 self._end(run_id, "failed", f"{type(exc).__name__}: {exc}", call)
         finally:
             self._contexts.pop(run_id, None)
-            self._progress.pop(run_id, None)
+            if self._progress.pop(run_id, None) is not None:
+                self._told_progress(run_id)
             self._release_lamps(run_id)
             self._current = None
             release_freed_memory()
