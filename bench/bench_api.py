@@ -3,10 +3,15 @@ uvicorn, with a background writer journaling readings (a stand-in for a running 
 versus idle; and the writer's cadence lateness with and without that API load.
 
     python bench/bench_api.py [--seconds 10] [--rate 200] [--writer-hz 100] [--window 1]
-                              [--settle 0.2]
+                              [--settle 0.2] [--in-process]
 
-Three conditions, same process layout each time (uvicorn + writer thread in this process, as
-the daemon hosts the sequencer; the HTTP client in a subprocess):
+The process layout is the daemon's (decision 0017): this process is the daemon (the writer
+thread journaling as the sequencer does, the full application on uvicorn on an internal Unix
+socket) and the API front is its own process, forked from this one as ``spherelab serve``
+forks it (``daemon.front.Front``), serving GET /runs/{id} from the database; the HTTP client is
+a third process.  ``--in-process``: the layout before decision 0017, uvicorn with the API in
+this process beside the writer (compare the two, interleaved, on a shared machine).
+Three conditions:
   A  writer alone          -> writer lateness baseline
   B  API load alone        -> latency baseline
   C  API load + writer     -> latency and lateness under both
@@ -27,6 +32,7 @@ printed.  Not a test: the numbers depend on the machine; the ratios are what to 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import socket
 import subprocess
@@ -39,7 +45,8 @@ from pathlib import Path
 import uvicorn
 
 from spherelab.daemon import tokens
-from spherelab.daemon.api import create_app
+from spherelab.daemon.api import ApiSettings, create_app
+from spherelab.daemon.front import UPSTREAM_KEEPALIVE_S, Front, bind_public
 from spherelab.daemon.sequencer.executor import SWITCH_INTERVAL_S
 from spherelab.daemon.storage import open_store
 
@@ -149,6 +156,9 @@ def main() -> int:
     ap.add_argument("--switch-interval", type=float, default=SWITCH_INTERVAL_S,
                     help="sys.setswitchinterval for this process (the GIL hand-over), s; "
                     "default: what the daemon's sequencer sets, 0.005 is CPython's")
+    ap.add_argument("--in-process", action="store_true",
+                    help="the API on uvicorn in the writer's process (before decision 0017) "
+                    "instead of the daemon's API front process")
     args = ap.parse_args()
     sys.setswitchinterval(args.switch_interval)
     cycles = max(1, round(args.seconds / args.window))
@@ -159,16 +169,36 @@ def main() -> int:
     run_id = store.create_run("substitution", {"standard_lamp": "std", "duts": ["a"]})["id"]
     store.transition(run_id, "running")
     app = create_app(store, None)
-    # proto must say TCP: asyncio sets TCP_NODELAY only on sockets whose proto is
-    # IPPROTO_TCP, and without it Nagle + delayed ACK add ~40 ms to every response
-    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM, socket.IPPROTO_TCP)
-    sock.bind(("127.0.0.1", 0))
-    port = sock.getsockname()[1]
-    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False))
-    th = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
+    front = None
+    if args.in_process:
+        # proto must say TCP: asyncio sets TCP_NODELAY only on sockets whose proto is
+        # IPPROTO_TCP, and without it Nagle + delayed ACK add ~40 ms to every response
+        sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM, socket.IPPROTO_TCP)
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+        server = uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False))
+        th = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
+    else:  # as ``spherelab serve`` runs: the front forked before any thread starts
+        listeners = bind_public("127.0.0.1", 0)
+        port = listeners[0].getsockname()[1]
+        front = Front(listeners)
+        front.fork()
+        uds = str(tmp / "api.sock")
+        server = uvicorn.Server(uvicorn.Config(app, uds=uds, log_level="warning",
+                                               access_log=False,
+                                               timeout_keep_alive=UPSTREAM_KEEPALIVE_S))
+        th = threading.Thread(target=server.run, daemon=True)
     th.start()
     while not server.started:
         time.sleep(0.01)
+    if front is not None:
+        front.start({"db_url": store.engine.url.render_as_string(hide_password=False),
+                     "files_dir": str(store.files.root), "station_id": store.station,
+                     "settings": dataclasses.asdict(ApiSettings()), "upstream": uds,
+                     "host": "127.0.0.1", "port": port})
+        front.serve([1.0, time.time()])
+        if not front.wait_ready(120):
+            raise SystemExit(f"the API front did not start: {front.failed}")
     url = f"http://127.0.0.1:{port}/api/v1/runs/{run_id}"
     for _ in range(20):  # warm the writer's path (compiled statements, connection)
         store.append_reading(run_id, quantity="photocurrent_a", value=0.0, unit="A",
@@ -188,6 +218,8 @@ def main() -> int:
     if client.returncode:
         raise SystemExit(f"the HTTP client failed (exit {client.returncode})")
     w.join()
+    if front is not None:
+        front.join()
     server.should_exit = True
     th.join(10)
     lat = {CYCLE[int(j)][0]: xs for j, xs in json.loads(out)["latency_s"].items()}
@@ -196,6 +228,8 @@ def main() -> int:
         return f"{x * 1e3:7.2f} ms"
 
     lb, lc = lat["B"], lat["C"]
+    print("layout: " + ("API in the writer's process (--in-process)" if args.in_process
+                        else "API front in its own process (the daemon's)"))
     print(
         f"GET /api/v1/runs/{{id}} at {args.rate:g} req/s from a second process; conditions "
         f"alternate in {args.window:g} s windows, {cycles * args.window:g} s each; switch "

@@ -16,6 +16,14 @@ TimeoutStopSec / TimeoutStartSec does not run out under a slow ramp.
 
 ``serve`` hands the sequencer (``Sequencer`` on the connected station) and the catalogue of
 the definitions it runs to the run service.
+
+The public port is served by the API front, a process of its own (daemon/front.py, decision
+0017): ``serve`` binds the port, forks the front before any thread runs, and serves the
+application on a Unix socket in a private temporary directory; the front answers GET /runs
+and GET /runs/{id} from the database (with the sequencer's live progress, pushed to it) and
+forwards the rest there.  The sequencer's sampling thus never waits for the API's
+interpreter.  ``READY=1`` waits for the front; a stop signal stops it first thing (the port
+closes as it always did); the front dies with the daemon and is started again if it dies alone.
 """
 
 from __future__ import annotations
@@ -339,6 +347,7 @@ def _serve_with_front(args: argparse.Namespace, notify: SdNotify, stops: StopSig
 
     from .api import ApiSettings, StorageRunService, create_app
     from .api.app import RunningStationDevices
+    from .front import UPSTREAM_KEEPALIVE_S
     from .redact import install_log_redaction, mask_secrets
     from .storage import StationInUse
     from .storage.repository import StationLease
@@ -395,6 +404,7 @@ def _serve_with_front(args: argparse.Namespace, notify: SdNotify, stops: StopSig
     config = uvicorn.Config(
         app,
         uds=front.config["upstream"],
+        timeout_keep_alive=UPSTREAM_KEEPALIVE_S,  # the front closes idle connections first
         log_level="info",
         lifespan="on",
         timeout_graceful_shutdown=10,

@@ -60,6 +60,9 @@ _HOP = frozenset({b"connection", b"keep-alive", b"proxy-authenticate", b"proxy-a
 # this process's uvicorn sets these on every response, as the daemon's did
 _OWN_RESPONSE_HEADERS = frozenset({b"date", b"server"})
 METRICS_EVERY_S = 1.0
+KEEPALIVE_S = 2.0
+# what the daemon's server keeps an idle connection from the front open for (> KEEPALIVE_S)
+UPSTREAM_KEEPALIVE_S = 30
 PR_SET_PDEATHSIG = 1
 
 
@@ -118,7 +121,11 @@ class FrontApp:
         self.client = httpx.AsyncClient(
             transport=httpx.AsyncHTTPTransport(uds=upstream_uds),
             timeout=httpx.Timeout(None, connect=10.0),  # event streams idle for long
-            limits=httpx.Limits(max_connections=None, max_keepalive_connections=32),
+            # an idle connection is dropped here well before the daemon's server would close
+            # it (uvicorn's keep-alive timeout, 5 s by default): a request never meets a
+            # connection the daemon is closing
+            limits=httpx.Limits(max_connections=None, max_keepalive_connections=32,
+                                keepalive_expiry=KEEPALIVE_S),
         )
         self.observed: list[list[Any]] = []
 
@@ -210,7 +217,14 @@ class FrontApp:
             content=body() if has_body else None)
         started = False
         try:
-            response = await self.client.send(request, stream=True)
+            try:
+                response = await self.client.send(request, stream=True)
+            except (httpx.ReadError, httpx.RemoteProtocolError):
+                if has_body or scope["method"] not in ("GET", "HEAD"):
+                    raise
+                # a read on a connection that broke before any answer: once more, on a new
+                # one (a safe method only: a control request is never sent twice)
+                response = await self.client.send(request, stream=True)
         except httpx.HTTPError as exc:
             if not gone.is_set():
                 await self._unavailable(scope, receive, send, exc)

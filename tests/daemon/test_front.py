@@ -308,3 +308,54 @@ def test_the_front_process_serves_publishes_and_stops(sqlite_store: Store) -> No
     assert not front.alive()
     with pytest.raises(httpx.ConnectError):
         httpx.get(f"http://127.0.0.1:{port}{API}/health", timeout=5)
+
+
+DAEMON = r"""
+import dataclasses, sys, tempfile, time
+from pathlib import Path
+from spherelab.daemon.api import ApiSettings
+from spherelab.daemon.front import Front, bind_public
+from spherelab.daemon.storage import open_store
+
+store = open_store(None, Path(sys.argv[1]))
+listeners = bind_public("127.0.0.1", 0)
+front = Front(listeners)
+front.fork()  # as spherelab serve does: before any thread
+front.start({"db_url": store.engine.url.render_as_string(hide_password=False),
+             "files_dir": str(store.files.root), "station_id": store.station,
+             "settings": dataclasses.asdict(ApiSettings()), "upstream": sys.argv[1] + "/none",
+             "host": "127.0.0.1", "port": listeners[0].getsockname()[1]})
+front.serve([1.0, time.time()])
+assert front.wait_ready(120), front.failed
+print(listeners[0].getsockname()[1], front.pid, flush=True)
+time.sleep(600)
+"""
+
+
+def test_a_killed_daemon_takes_its_front_and_the_port_with_it(tmp_path: Path) -> None:
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-c", DAEMON, str(tmp_path)],
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        port, front_pid = (int(x) for x in proc.stdout.readline().split())
+        # the front answers (a forwarded request to a daemon socket that is not there: 503)
+        r = httpx.get(f"http://127.0.0.1:{port}{API}/health", timeout=30)
+        assert r.status_code == 503 and r.headers["content-type"] == "application/problem+json"
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    for _ in range(200):  # the kernel kills the front at once; a bounded wait for the exit
+        try:
+            os.kill(front_pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.05)
+    with pytest.raises(httpx.ConnectError):
+        httpx.get(f"http://127.0.0.1:{port}{API}/health", timeout=5)
