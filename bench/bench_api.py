@@ -34,6 +34,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import socket
 import subprocess
 import sys
@@ -142,6 +143,42 @@ class Writer(threading.Thread):
                         target += self.period * ((done - target) // self.period + 1)
 
 
+class CpuMeter(threading.Thread):
+    """This process's CPU time (every thread: the writer's, and in ``--in-process`` the API's)
+    in each window of the schedule, past its lead-in: what the API costs the sampler's
+    interpreter, whatever the rest of the machine does."""
+
+    def __init__(self, t0: float, window: float, cycles: int, settle: float):
+        super().__init__(daemon=True)
+        self.t0, self.window, self.cycles, self.settle = t0, window, cycles, settle
+        self.cpu_s: dict[str, float] = {name: 0.0 for name, _, _ in CYCLE}
+        self.wall_s: dict[str, float] = {name: 0.0 for name, _, _ in CYCLE}
+
+    def run(self) -> None:
+        for k in range(self.cycles):
+            for j, (name, _, _) in enumerate(CYCLE):
+                begin = self.t0 + (k * len(CYCLE) + j) * self.window + self.settle
+                end = self.t0 + (k * len(CYCLE) + j + 1) * self.window
+                now = time.perf_counter()
+                if begin > now:
+                    time.sleep(begin - now)
+                c0, w0 = time.process_time(), time.perf_counter()
+                now = time.perf_counter()
+                if end > now:
+                    time.sleep(end - now)
+                self.cpu_s[name] += time.process_time() - c0
+                self.wall_s[name] += time.perf_counter() - w0
+
+
+def process_cpu_s(pid: int) -> float:
+    """User + system CPU of another process so far (Linux /proc)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return float("nan")
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=10.0,
@@ -212,12 +249,18 @@ def main() -> int:
         stdout=subprocess.PIPE, text=True,
     )
     w = Writer(store, run_id, args.writer_hz, t0, args.window, cycles, args.settle)
+    meter = CpuMeter(t0, args.window, cycles, args.settle)
+    front_cpu0 = process_cpu_s(front.pid) if front is not None and front.pid else None
     w.start()
+    meter.start()
     total = cycles * len(CYCLE) * args.window
     out, _ = client.communicate(timeout=total * 5 + 60)
     if client.returncode:
         raise SystemExit(f"the HTTP client failed (exit {client.returncode})")
     w.join()
+    meter.join()
+    front_cpu = (process_cpu_s(front.pid) - front_cpu0
+                 if front is not None and front.pid and front_cpu0 is not None else None)
     if front is not None:
         front.join()
     server.should_exit = True
@@ -272,6 +315,17 @@ def main() -> int:
         for k in range(cycles)
         if w.window_lateness_s.get((k, "C")) and w.window_lateness_s.get((k, "A"))
     )
+    n_api = len(lb) + len(lc)
+    cpu = {name: meter.cpu_s[name] / max(meter.wall_s[name], 1e-9) for name in meter.cpu_s}
+    print(
+        "the writer's process (the daemon's, the sampler's interpreter): CPU per wall second "
+        f"writer alone {cpu['A'] * 1e3:.0f} ms, API load alone {cpu['B'] * 1e3:.0f} ms, both "
+        f"{cpu['C'] * 1e3:.0f} ms; per API request under load alone "
+        f"{meter.cpu_s['B'] / max(len(lb), 1) * 1e3:.2f} ms"
+    )
+    if front_cpu is not None:
+        print(f"  the API front's process: {front_cpu / max(n_api, 1) * 1e3:.2f} ms CPU per "
+              f"request (all windows, {n_api} requests counted)")
     if paired:
         print(
             f"  lateness p99 ratio per cycle (C window / A window before it), {len(paired)} "

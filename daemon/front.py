@@ -93,7 +93,17 @@ class LiveProgress:
         self.clock = clock
         self.runs: dict[str, list[Any]] = {}
 
+    # the rest of RunExecutor: nothing of it is asked for on the paths the front serves
     def attach(self, store: Any) -> None:
+        pass
+
+    def submitted(self, run_id: str) -> None:
+        pass
+
+    def control(self, run_id: str, action: str, run: dict[str, Any]) -> None:
+        pass
+
+    def shutdown(self, timeout_s: float) -> None:
         pass
 
     def alive(self) -> bool:
