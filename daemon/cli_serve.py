@@ -18,7 +18,7 @@ TimeoutStopSec / TimeoutStartSec does not run out under a slow ramp.
 the definitions it runs to the run service.
 
 The public port is served by the API front, a process of its own (daemon/front.py, decision
-0017): ``serve`` binds the port, forks the front before any thread runs, and serves the
+0018): ``serve`` binds the port, forks the front before any thread runs, and serves the
 application on a Unix socket in a private temporary directory; the front answers GET /runs
 and GET /runs/{id} from the database (with the sequencer's live progress, pushed to it) and
 forwards the rest there.  The sequencer's sampling thus never waits for the API's
@@ -47,7 +47,7 @@ from typing import Any
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8470
-# how long the API front (its own process, decision 0017) may take to serve
+# how long the API front (its own process, decision 0018) may take to serve
 FRONT_START_S = 120.0
 # a port the daemon just lost to a kill -9 is held by its front for a moment more
 BIND_RETRY_S = 3.0
@@ -321,7 +321,7 @@ def _serve(args: argparse.Namespace, notify: SdNotify, stops: StopSignals) -> in
               file=sys.stderr)
         return 1
     # the public port, bound here and served by the API front, a process of its own (decision
-    # 0017): forked now, with the application imported and before any thread runs
+    # 0018): forked now, with the application imported and before any thread runs
     try:
         listeners = _bind_public(args.host, args.port)
     except OSError as exc:

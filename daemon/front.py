@@ -1,4 +1,4 @@
-"""The daemon's public HTTP front, in a process of its own (decision 0017).
+"""The daemon's public HTTP front, in a process of its own (decision 0018).
 
 A sequencer thread that wakes for a sample slot waits for the interpreter whenever the API
 holds it, and at 200 GET /runs/{id} per second the API held it a third of the time (decision

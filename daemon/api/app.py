@@ -233,7 +233,7 @@ def create_app(
     app.state.station = station
     app.state.devices = devices
     app.state.registry = registry
-    # what the API front (decision 0017) reports of the requests it answered goes here too
+    # what the API front (decision 0018) reports of the requests it answered goes here too
     app.state.http_metrics = (requests_total, latency)
     problems.install(app)
 

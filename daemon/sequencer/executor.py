@@ -184,7 +184,7 @@ class Sequencer:
         # run id -> (calls, their estimates, running index, lab time it started)
         self._progress: dict[str, tuple[list[StepCall], list[float], int, float]] = {}
         # told each change of that progress (run id, the entry or None when the run ends): the
-        # daemon's API front computes the live figures in its own process (decision 0017)
+        # daemon's API front computes the live figures in its own process (decision 0018)
         self.on_progress: Callable[[str, tuple[Any, ...] | None], None] | None = None
         self._wake = threading.Condition()
         self.reconciled: list[dict[str, Any]] = []

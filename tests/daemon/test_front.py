@@ -1,4 +1,4 @@
-"""The API front (daemon/front.py, decision 0017): its own process serves GET /runs and
+"""The API front (daemon/front.py, decision 0018): its own process serves GET /runs and
 GET /runs/{id} from the database and forwards everything else to the daemon's socket.  What a
 client gets through it must be what the daemon's application gives: status, headers (but the
 date), body — for the runs it reads (the live one's progress included) and for what it
