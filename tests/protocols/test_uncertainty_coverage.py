@@ -50,7 +50,7 @@ DUTS = ("led_omni", "led_panel", "led_spot", "led_filament")
 
 
 def _protocol_runs(tmp_path, seeds) -> list:
-    lab = CoverageLab(tmp_path, camera_px=128)
+    lab = CoverageLab(tmp_path, camera_px=256)
     try:
         return [lab.run(seed, DUTS[seed % len(DUTS)]) for seed in seeds]
     finally:
