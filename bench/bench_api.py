@@ -101,6 +101,7 @@ class Writer(threading.Thread):
         super().__init__(daemon=True)
         self.store, self.run_id, self.period = store, run_id, 1 / hz
         self.t0, self.window, self.cycles, self.settle = t0, window, cycles, settle
+        self.fifo_priority = 0
         # condition name -> samples
         self.lateness_s: dict[str, list[float]] = {name: [] for name, _, on in CYCLE if on}
         self.append_s: dict[str, list[float]] = {name: [] for name, _, on in CYCLE if on}
@@ -108,6 +109,8 @@ class Writer(threading.Thread):
         self.window_lateness_s: dict[tuple[int, str], list[float]] = {}
 
     def run(self) -> None:
+        if self.fifo_priority:  # real-time: the writer takes a core from any normal thread
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.fifo_priority))
         i = 0
         for k in range(self.cycles):
             for j, (name, _, on) in enumerate(CYCLE):
@@ -193,6 +196,12 @@ def main() -> int:
     ap.add_argument("--switch-interval", type=float, default=SWITCH_INTERVAL_S,
                     help="sys.setswitchinterval for this process (the GIL hand-over), s; "
                     "default: what the daemon's sequencer sets, 0.005 is CPython's")
+    ap.add_argument("--writer-fifo", type=int, default=0, metavar="PRIORITY",
+                    help="run the writer thread SCHED_FIFO at this priority (needs root or "
+                         "RLIMIT_RTPRIO); 0 = the normal scheduler, as the daemon samples today")
+    ap.add_argument("--client-nice", type=int, default=0,
+                    help="niceness of the HTTP client process (a lab's clients are on other "
+                         "machines; on this one the client competes with the daemon for a core)")
     ap.add_argument("--in-process", action="store_true",
                     help="the API on uvicorn in the writer's process (before decision 0017) "
                     "instead of the daemon's API front process")
@@ -247,8 +256,10 @@ def main() -> int:
         [sys.executable, "-c", CLIENT, url, token, str(args.rate), repr(t0), str(args.window),
          str(cycles), str(args.settle), json.dumps([load for _, load, _ in CYCLE])],
         stdout=subprocess.PIPE, text=True,
+        preexec_fn=(lambda: os.nice(args.client_nice)) if args.client_nice else None,
     )
     w = Writer(store, run_id, args.writer_hz, t0, args.window, cycles, args.settle)
+    w.fifo_priority = args.writer_fifo
     meter = CpuMeter(t0, args.window, cycles, args.settle)
     front_cpu0 = process_cpu_s(front.pid) if front is not None and front.pid else None
     w.start()
