@@ -312,17 +312,6 @@ def build_front_app(config: dict[str, Any], progress: LiveProgress) -> FrontApp:
 
 
 # ------------------------------------------------------------------ the front's process
-# the front runs at this niceness above the daemon's: when both want a core, the scheduler gives
-# the daemon's sampler the CPU first (the front shares no interpreter with it, so a descheduled
-# front holds nothing the sampler waits for; decision 0018)
-FRONT_NICENESS = 10
-
-
-def _yield_to_daemon() -> None:
-    with contextlib.suppress(OSError):
-        os.nice(FRONT_NICENESS)
-
-
 def _die_with_parent(parent: int) -> None:
     with contextlib.suppress(OSError, AttributeError):
         ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
@@ -337,7 +326,6 @@ def front_main(argv: list[str] | None = None) -> int:
     ap.add_argument("--parent", type=int, required=True)
     args = ap.parse_args(argv)
     _die_with_parent(args.parent)
-    _yield_to_daemon()
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     from .redact import install_log_redaction
 
@@ -508,7 +496,6 @@ class Front:
                 for sig in (signal.SIGTERM, signal.SIGINT):  # the daemon's handlers: not ours
                     signal.signal(sig, signal.SIG_DFL)
                 _die_with_parent(parent)
-                _yield_to_daemon()
                 code = asyncio.run(_serve(theirs, self.listeners))
             except BaseException:
                 log.exception("the API front failed")
