@@ -123,7 +123,8 @@ def test_sim_process_in_python_without_instrument_modules(tmp_path):
                                             "standard_lamps", "spectrometers",
                                             "sphere_geometry", "reference_photometer",
                                             "external_aperture"}
-        assert data["cameras"] == {}  # no camera served, none declared
+        # no camera served: the truth is the declared camera's, built as a server would
+        assert set(data["cameras"]) == {"fisheye"}
     finally:
         sim.close()
 
