@@ -509,7 +509,7 @@ def fisheye_geometric(ctx: StepContext, n_frames: int, pattern: list[int], squar
         raise StepFailed("fisheye_geometric: an unattended run needs the stage to hold the "
                          "target, which this station does not do yet; run it attended (the "
                          "operator shows the target at each prompted pose)")
-    rs = sphere_radius_m
+    rs = sphere_radius_m if sphere_radius_m else None  # 0: the sphere_geometry record's
     if rs is None:
         geo = ctx.calibrations.get("sphere_geometry")
         rs = geo.get("radius_m") if geo else None

@@ -74,6 +74,7 @@ UNIT_COST_S: dict[str, float] = {
     "tests/e2e/test_overnight.py": 300,
     "tests/e2e/test_substitution.py": 270,
     "tests/e2e/test_absolute.py": 260,
+    "tests/e2e/test_absolute_blank.py": 400,
     "tests/daemon/test_cli_serve.py": 250,
     "tests/protocols/test_uncertainty_coverage.py": 220,
     "tests/e2e/test_dead_lab_stop.py": 200,

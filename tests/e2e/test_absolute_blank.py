@@ -13,7 +13,6 @@ test only), and every result names the records those runs produced."""
 
 from __future__ import annotations
 
-import json
 import re
 import time
 from collections.abc import Iterator
@@ -91,17 +90,15 @@ def blank(lab: LabDaemon, operator: BlankOperator) -> dict[str, Any]:
     duts = sorted(n for n, lamp in truth["lamps"].items() if lamp["kind"] == "dut")
     std = next(n for n, lamp in truth["lamps"].items() if lamp["kind"] == "standard")
     # what the lab types: its DUTs and where its beam first hits the wall (the set-up's
-    # geometry, from the port drawing); the sphere's radius from its drawing (the station's
-    # sphere_geometry file: fisheye_calibration's shipped sphere_radius_m is the 1.65 m sphere's)
+    # geometry, from the port drawing); fisheye_calibration takes the sphere's radius from the
+    # station's sphere_geometry record (its shipped default)
     params = {"duts": duts, "first_hit_theta_deg": 90.0, "first_hit_phi_deg": -45.0}
-    drawing = json.loads(lab.calibration_files()["sphere_geometry"].read_text(encoding="utf-8"))
-    radius = float(drawing["radius_m"])
     out: dict[str, Any] = {"truth": truth, "duts": duts, "calibrations": {},
                            "refused": lab.api.post("/protocols/validate", {
                                "protocol": "absolute", "parameters": params}, expect=200)}
     for protocol, p, timeout_s in (
             ("srdf_scan", {"unattended": True}, 1800),
-            ("fisheye_calibration", {"sphere_radius_m": radius}, 900),
+            ("fisheye_calibration", {}, 900),
             ("spectral_throughput", {"standard_lamp": std, "unattended": True}, 600)):
         got = _run(lab, operator, protocol, p, timeout_s)
         out["calibrations"][protocol] = got
