@@ -107,16 +107,7 @@ POINTS = {
 }
 
 
-# two groups of crashes, each on its own lab (a worker of its own under ``--dist loadgroup``):
-# the six in a row on one lab were one of the suite's longest tails
-CRASHES_A = pytest.mark.xdist_group("crash-a")
-CRASHES_B = pytest.mark.xdist_group("crash-b")
-GROUP_OF = {"ramp": CRASHES_A, "reading before its commit": CRASHES_A,
-            "stabilisation": CRASHES_A, "readings burst": CRASHES_B,
-            "result computation": CRASHES_B}
-
-
-@pytest.mark.parametrize("point", [pytest.param(p, marks=GROUP_OF[p]) for p in POINTS])
+@pytest.mark.parametrize("point", POINTS)
 def test_kill_restart_resume(lab: LabDaemon, operator: Operator, truth_default: dict[str, Any],
                              crash_table: Path, point: str) -> None:
     row = {"point": point, "killed_in": "?", "after": "?", "resumed": "?", "detail": ""}
@@ -182,7 +173,6 @@ def test_kill_restart_resume(lab: LabDaemon, operator: Operator, truth_default: 
         row["detail"] = "; ".join(details)
 
 
-@CRASHES_B
 def test_power_cut_of_daemon_and_lab_together(lab: LabDaemon, operator: Operator,
                                               truth_default: dict[str, Any],
                                               crash_table: Path) -> None:

@@ -27,10 +27,6 @@ import pytest
 from e2ekit import SPHERELAB, LabDaemon, Operator, submit, wait_state
 
 pytestmark = pytest.mark.slow
-# two groups of stops, each on its own lab (a worker of its own under ``--dist loadgroup``):
-# every stop takes a minute of real time, and the four in a row were the suite's longest tail
-STOPS_A = pytest.mark.xdist_group("realtime-shutdown-a")
-STOPS_B = pytest.mark.xdist_group("realtime-shutdown-b")
 
 RAMP_A_PER_S = 0.2  # std_1 at 2.9 A: 15 s up, 15 s down at time scale 1 (its safe rate is 0.24)
 STD_CURRENT_A = 2.9
@@ -142,7 +138,6 @@ def check_stopped(lab: LabDaemon, rid: str) -> None:
     assert all(a == 0.0 for a in lamp_currents(lab).values())
 
 
-@STOPS_A
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
 def test_a_stop_signal_ramps_the_lit_lamp_down_and_interrupts_the_run(
         running: LabDaemon, sig: signal.Signals) -> None:
@@ -154,7 +149,6 @@ def test_a_stop_signal_ramps_the_lit_lamp_down_and_interrupts_the_run(
     check_stopped(running, rid)
 
 
-@STOPS_B
 def test_a_second_sigterm_during_the_ramp_down_does_not_cut_it_short(
         running: LabDaemon) -> None:
     rid = start_a_warm_up(running)
@@ -170,7 +164,6 @@ def test_a_second_sigterm_during_the_ramp_down_does_not_cut_it_short(
     check_stopped(running, rid)
 
 
-@STOPS_B
 def test_a_stop_during_start_up_reconciliation_lets_its_ramp_down_finish(
         running: LabDaemon) -> None:
     """The daemon dies (SIGKILL) with the lamp lit; the next one ramps it down before it
@@ -214,11 +207,8 @@ def test_a_stop_during_start_up_reconciliation_lets_its_ramp_down_finish(
     assert all(a == 0.0 for a in lamp_currents(running).values())
 
 
-@pytest.mark.parametrize("stops", [pytest.param("a", marks=STOPS_A),
-                                   pytest.param("b", marks=STOPS_B)])
-def test_the_lamp_went_down_as_a_ramp(rt_lab: LabDaemon, stops: str) -> None:
-    """Across the stops above (of its group, on the lab they shared), std_1 never stepped
-    down faster than its rate."""
+def test_the_lamp_went_down_as_a_ramp(rt_lab: LabDaemon) -> None:
+    """Across the stops above, std_1 never stepped down faster than its rate."""
     pts = [s for s in rt_lab.control.get("/setpoints")["setpoints"]
            if s["channel"] == "supply_std"]
     assert pts, "no setpoints on supply_std"
