@@ -68,9 +68,11 @@ def scenario_with_instruments(name: str, directory: Path, camera_px: int = 0) ->
             text += block
     # the shipped default scenario declares a 1024² fisheye camera; the rig chooses its own
     # (none, or a small one for speed)
+    shipped = re.search(r"\[instruments\.fisheye\][^\[]*", text)
+    render = re.search(r'^render = "\w+"', shipped.group(0), re.M) if shipped else None
     text = re.sub(r"\[instruments\.fisheye\][^\[]*", "", text)
-    if camera_px:
-        text += CAMERA.format(size=int(camera_px))
+    if camera_px:  # rendered as the shipped camera is
+        text += CAMERA.format(size=int(camera_px)) + (render.group(0) + "\n" if render else "")
     path.write_text(text, encoding="utf-8")
     return path
 

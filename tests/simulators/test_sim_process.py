@@ -161,8 +161,10 @@ def test_calibrations_modes_and_their_labels(tmp_path, mode):
         assert {k: labels[k] for k in certificates} == dict.fromkeys(certificates,
                                                                      "certificate")
         geometry = records["sphere_geometry"]
+        # the drawing's occluders: both baffles and the holder (the radiosity render's camera
+        # sees the auxiliary baffle behind the detector baffle's rim)
         assert {o["name"] for o in geometry["occluders"]} == {
-            "detector baffle", "lamp holder plate", "lamp holder rod"}
+            "detector baffle", "auxiliary baffle", "lamp holder plate", "lamp holder rod"}
         assert "detector port" in {p["name"] for p in geometry["ports"]}
         with urllib.request.urlopen(doc["simulator"]["control"] + "/truth", timeout=30) as r:
             truth = json.loads(r.read())
