@@ -7,7 +7,7 @@ import datetime as dt
 import math
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import select, update
 
 from ._base import StoreBase, _check_json, _check_name, as_utc, iso
 from .errors import AlreadyExists, InvalidValue, LampHeld, NotFound
@@ -111,18 +111,23 @@ class LampsMixin(StoreBase):
             return self._lamp_dict(lamp)
 
     def release_lamps(self, run_id: str) -> list[str]:
-        """Check in every lamp this station's run ``run_id`` has out; returns their names."""
+        """Check in every lamp this station's run ``run_id`` has out; returns their names.
+
+        One conditional UPDATE: a lamp another run has checked out since (its holder's run
+        over) is not this run's to release.  A read and then an update by primary key would
+        clear that new holder's lease where the database takes no row lock (SQLite reads
+        outside the write transaction)."""
         with self._write() as s:
-            lamps = list(s.scalars(select(Lamp).where(Lamp.held_by_station == self.station,
-                                                      Lamp.held_by_run == run_id)
-                                   .with_for_update()))
-            for lamp in lamps:
-                lamp.held_by_station = None
-                lamp.held_by_run = None
-                lamp.held_since = None
-                self._event(s, "lamp", {"action": "released", "lamp": lamp.name,
+            names = list(s.execute(
+                update(Lamp)
+                .where(Lamp.held_by_station == self.station, Lamp.held_by_run == run_id)
+                .values(held_by_station=None, held_by_run=None, held_since=None)
+                .returning(Lamp.name)
+                .execution_options(synchronize_session=False)).scalars())
+            for name in names:
+                self._event(s, "lamp", {"action": "released", "lamp": name,
                                         "station": self.station, "run": run_id}, run_id)
-            return [lamp.name for lamp in lamps]
+            return names
 
     def lamp_holder(self, name: str) -> dict[str, Any] | None:
         """Who has ``name`` checked out and still needs it ({station, run, since}), else None."""
