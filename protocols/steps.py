@@ -60,6 +60,20 @@ def slot(state: dict[str, Any], key: str) -> dict[str, Any]:
 
 # --- dark and operator -------------------------------------------------------------------------
 
+
+def _prepare_photometer(ctx: Any, phot: Any, name: str, nplc: Any) -> None:
+    """Autorange, the step's integration time where the picoammeter has one, and a zero
+    correction (journaled) where it can."""
+    caps = phot.capabilities
+    if caps.nplc:
+        phot.configure(autorange=True, nplc=float(nplc))
+    else:
+        phot.configure(autorange=True)
+    if caps.zero_correct:
+        phot.zero_correct()
+        ctx.record("zero_correct", None, kind="note", instrument=name)
+
+
 @step("dark", estimate=lambda p: 60.0 + p["n"] * 0.1, n=20, nplc=5.0,
       spectrum_times_us=[10_000, 1_000_000], spectrum_scans=10)
 def dark(ctx: StepContext, n: int, nplc: float, spectrum_times_us: list[int],
@@ -77,15 +91,7 @@ def dark(ctx: StepContext, n: int, nplc: float, spectrum_times_us: list[int],
         ctx.record("relays", 0.0, kind="note", instrument="relay",
                    extra={"states": {str(k): v for k, v in ctx.instruments.relay.states()
                                      .items()}})
-    phot = ctx.instruments.photometer
-    caps = phot.capabilities
-    if caps.nplc:
-        phot.configure(autorange=True, nplc=float(nplc))
-    else:
-        phot.configure(autorange=True)
-    if caps.zero_correct:
-        phot.zero_correct()
-        ctx.record("zero_correct", None, kind="note", instrument="photometer")
+    _prepare_photometer(ctx, ctx.instruments.photometer, "photometer", nplc)
     values = ctx.photometer_burst(n, "dark_photocurrent")
     dark_a = float(np.mean(values))
     slot(ctx.state, "dark")["photometer_a"] = dark_a
@@ -403,14 +409,7 @@ def reference_illuminance(ctx: StepContext, lamp: str, instrument: str, n: int, 
             f"measures Ev at the precision aperture with it; add [instruments.{instrument}] "
             "(the illuminance head's picoammeter) to the station file"
             + (f", or name one of {', '.join(have)} as the step's instrument" if have else ""))
-    caps = phot.capabilities
-    if caps.nplc:
-        phot.configure(autorange=True, nplc=float(nplc))
-    else:
-        phot.configure(autorange=True)
-    if caps.zero_correct:
-        phot.zero_correct()
-        ctx.record("zero_correct", None, kind="note", instrument=instrument)
+    _prepare_photometer(ctx, phot, instrument, nplc)
     target = slot(ctx.state, "reference_illuminance")
     target.update({"instrument": instrument, "lamp": lamp})
     dark: list[float] = []

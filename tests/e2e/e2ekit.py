@@ -541,7 +541,9 @@ class CalibrationOperator(Operator):
     """An operator who also does what ``fisheye_calibration`` asks, at the virtual lab's control
     side: holds the checkerboard at the pose each prompt states (``PUT /camera_view``), puts it
     away, moves the camera onto the rotation stage before the flat-field source's opening and
-    back (``PUT /stage``); every other prompt is a mount, as :class:`Operator` does."""
+    back (``PUT /stage``), places the reference photometer's head at the precision aperture and
+    takes it away (``PUT /reference_head``); every other prompt is a mount, as
+    :class:`Operator` does."""
 
     def __init__(self, lab: LabDaemon) -> None:
         self.prompts: list[str] = []
@@ -550,6 +552,13 @@ class CalibrationOperator(Operator):
     def _act(self, awaiting: dict[str, Any]) -> dict[str, Any]:
         prompt = str(awaiting.get("prompt") or "")
         self.prompts.append(prompt)
+        # the absolute method's reference photometer head, in the precision aperture's plane
+        # and away again (the simulator's PUT /reference_head)
+        for start, placed in (("place the reference photometer head", True),
+                              ("take the reference photometer head", False)):
+            if prompt.startswith(start):
+                return {"prompt": prompt,
+                        **self.control.put("/reference_head", {"placed": placed})}
         pose = _POSE.search(prompt)
         if pose:
             rvec = [float(v) for v in pose.group(3).split(",")]
@@ -571,3 +580,28 @@ class CalibrationOperator(Operator):
         else:
             done = super()._act(awaiting)
         return {"prompt": prompt, **done}
+
+
+def run_attended(lab: LabDaemon, operator: Operator, protocol: str,
+                 parameters: dict[str, Any], timeout_s: float) -> dict[str, Any]:
+    """Validate, submit and follow one run to its end while ``operator`` answers its prompts;
+    an operator who cannot do what a prompt asks ends the wait at once.  Returns the run, its
+    event stream, the validation report and the wall and lab seconds it took."""
+    report = lab.api.post("/protocols/validate", {"protocol": protocol,
+                                                   "parameters": parameters}, expect=200)
+    assert report["valid"], (protocol, report["problems"])
+    t0, lab_t0 = time.monotonic(), lab.control.now_s()
+    run_id = submit(lab.api, protocol, parameters)
+    sse = SseFollower(lab.api, run_id)
+    end = time.monotonic() + timeout_s
+    while True:
+        run = lab.api.get(f"/runs/{run_id}")
+        if run["state"] in TERMINAL or operator.errors:
+            break
+        assert time.monotonic() < end, f"{protocol} still {run['state']} at {run['step']}"
+        time.sleep(0.1)
+    assert not operator.errors, (protocol, operator.errors[-3:])
+    sse.wait(30)
+    sse.close()
+    return {"id": run_id, "run": run, "sse": sse, "report": report,
+            "wall_s": time.monotonic() - t0, "lab_s": lab.control.now_s() - lab_t0}

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from e2ekit import SPHERELAB, LabDaemon, Operator, SseFollower, submit, wait_state
+from e2ekit import SPHERELAB, CalibrationOperator, LabDaemon, SseFollower, submit, wait_state
 
 # typed inputs the absolute method no longer takes: each is measured or on record now
 NOT_TYPED = ("reference_illuminance_lx", "aperture_area_m2", "ka", "beta", "F_ref",
@@ -41,34 +41,15 @@ def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LabDaemon]:
         daemon.close()
 
 
-class ApertureOperator(Operator):
-    """An operator who also places the reference photometer's head in the precision aperture's
-    plane when asked, and takes it away (the simulator's ``PUT /reference_head``); every other
-    prompt is a mount, as :class:`Operator` does."""
-
-    def __init__(self, lab: LabDaemon) -> None:
-        self.prompts: list[str] = []
-        super().__init__(lab)
-
-    def _act(self, awaiting: dict[str, Any]) -> dict[str, Any]:
-        prompt = str(awaiting.get("prompt") or "")
-        self.prompts.append(prompt)
-        if prompt.startswith("place the reference photometer head"):
-            return {"prompt": prompt, **self.control.put("/reference_head", {"placed": True})}
-        if prompt.startswith("take the reference photometer head"):
-            return {"prompt": prompt, **self.control.put("/reference_head", {"placed": False})}
-        return super()._act(awaiting)
-
-
 @pytest.fixture(scope="module")
-def operator(lab: LabDaemon) -> Iterator[ApertureOperator]:
-    op = ApertureOperator(lab)
+def operator(lab: LabDaemon) -> Iterator[CalibrationOperator]:
+    op = CalibrationOperator(lab)
     yield op
     op.close()
 
 
 @pytest.fixture(scope="module")
-def absolute_run(lab: LabDaemon, operator: ApertureOperator) -> dict[str, Any]:
+def absolute_run(lab: LabDaemon, operator: CalibrationOperator) -> dict[str, Any]:
     truth = lab.truth()
     duts = [n for n, lamp in truth["lamps"].items() if lamp["kind"] == "dut"]
     scen = tomllib.loads(Path(lab.station_doc["simulator"]["scenario_file"]).read_text())

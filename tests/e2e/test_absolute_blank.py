@@ -6,7 +6,7 @@ the ``external_aperture`` record: the aperture's area from its certificate, ka a
 characterisation of its set-up — the twin's values, labelled so per field); the absolute dry run
 is refused naming the records it lacks; the lab measures them with ``srdf_scan`` (the beam lamp
 on the stage), ``fisheye_calibration`` (checkerboard poses and the flat-field scan, which
-:class:`BlankOperator` does at the simulator's control side) and ``spectral_throughput``, each
+:class:`CalibrationOperator` does at the simulator's control side) and ``spectral_throughput``, each
 at its shipped defaults; then ``absolute`` of both DUTs, ks from the fisheye (``ks_source =
 "auto"``), judged against the twin's truth (``GET /truth`` on the control endpoint, read by this
 test only), and every result names the records those runs produced."""
@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from e2ekit import TERMINAL, CalibrationOperator, LabDaemon, SseFollower, submit
+from e2ekit import CalibrationOperator, LabDaemon, run_attended
 
 FLUX_REL = 1e-3  # the issue's "within 0.1 % of the truth" from measured records only
 PRODUCES = {"srdf_scan": ["srdf"], "fisheye_calibration": ["camera_intrinsics", "flat_field"],
@@ -37,52 +37,15 @@ def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LabDaemon]:
         daemon.close()
 
 
-class BlankOperator(CalibrationOperator):
-    """The calibration operator (checkerboard, camera on the stage, mounts) who also places the
-    reference photometer's head in the precision aperture's plane and takes it away."""
-
-    def _act(self, awaiting: dict[str, Any]) -> dict[str, Any]:
-        prompt = str(awaiting.get("prompt") or "")
-        for start, placed in (("place the reference photometer head", True),
-                              ("take the reference photometer head", False)):
-            if prompt.startswith(start):
-                self.prompts.append(prompt)
-                return {"prompt": prompt,
-                        **self.control.put("/reference_head", {"placed": placed})}
-        return super()._act(awaiting)
-
-
 @pytest.fixture(scope="module")
-def operator(lab: LabDaemon) -> Iterator[BlankOperator]:
-    op = BlankOperator(lab)
+def operator(lab: LabDaemon) -> Iterator[CalibrationOperator]:
+    op = CalibrationOperator(lab)
     yield op
     op.close()
 
 
-def _run(lab: LabDaemon, operator: BlankOperator, protocol: str, parameters: dict[str, Any],
-         timeout_s: float) -> dict[str, Any]:
-    report = lab.api.post("/protocols/validate", {"protocol": protocol,
-                                                   "parameters": parameters}, expect=200)
-    assert report["valid"], (protocol, report["problems"])
-    t0, lab_t0 = time.monotonic(), lab.control.now_s()
-    run_id = submit(lab.api, protocol, parameters)
-    sse = SseFollower(lab.api, run_id)
-    end = time.monotonic() + timeout_s
-    while True:  # an operator who cannot do what a prompt asks ends the wait at once
-        run = lab.api.get(f"/runs/{run_id}")
-        if run["state"] in TERMINAL or operator.errors:
-            break
-        assert time.monotonic() < end, f"{protocol} still {run['state']} at {run['step']}"
-        time.sleep(0.1)
-    assert not operator.errors, (protocol, operator.errors[-3:])
-    sse.wait(30)
-    sse.close()
-    return {"id": run_id, "run": run, "sse": sse, "report": report,
-            "wall_s": time.monotonic() - t0, "lab_s": lab.control.now_s() - lab_t0}
-
-
 @pytest.fixture(scope="module")
-def blank(lab: LabDaemon, operator: BlankOperator) -> dict[str, Any]:
+def blank(lab: LabDaemon, operator: CalibrationOperator) -> dict[str, Any]:
     """The whole sequence once per module: the refused dry run, the three calibration runs, the
     absolute run, and the truth."""
     t0 = time.monotonic()
@@ -100,10 +63,10 @@ def blank(lab: LabDaemon, operator: BlankOperator) -> dict[str, Any]:
             ("srdf_scan", {"unattended": True}, 1800),
             ("fisheye_calibration", {}, 900),
             ("spectral_throughput", {"standard_lamp": std, "unattended": True}, 600)):
-        got = _run(lab, operator, protocol, p, timeout_s)
+        got = run_attended(lab, operator, protocol, p, timeout_s)
         out["calibrations"][protocol] = got
         assert got["run"]["state"] == "completed", (protocol, got["run"]["failure_reason"])
-    out["absolute"] = ab = _run(lab, operator, "absolute", params, 900)
+    out["absolute"] = ab = run_attended(lab, operator, "absolute", params, 900)
     out["result"] = (lab.api.get(f"/runs/{ab['id']}/result")
                      if ab["run"]["state"] == "completed" else None)
     out["truth_srdf"] = lab.control.get("/truth/srdf")

@@ -19,11 +19,9 @@ from typing import Any
 import pytest
 from e2ekit import (
     DEFAULT_DUTS,
-    TERMINAL,
     CalibrationOperator,
     LabDaemon,
-    SseFollower,
-    submit,
+    run_attended,
 )
 
 FLUX_REL = 5e-4
@@ -51,28 +49,6 @@ def operator(lab: LabDaemon) -> Iterator[CalibrationOperator]:
     op.close()
 
 
-def _run(lab: LabDaemon, operator: CalibrationOperator, protocol: str,
-         parameters: dict[str, Any], timeout_s: float) -> dict[str, Any]:
-    report = lab.api.post("/protocols/validate", {"protocol": protocol,
-                                                   "parameters": parameters}, expect=200)
-    assert report["valid"], (protocol, report["problems"])
-    t0, lab_t0 = time.monotonic(), lab.control.now_s()
-    run_id = submit(lab.api, protocol, parameters)
-    sse = SseFollower(lab.api, run_id)
-    end = time.monotonic() + timeout_s
-    while True:  # an operator who cannot do what a prompt asks ends the wait at once
-        run = lab.api.get(f"/runs/{run_id}")
-        if run["state"] in TERMINAL or operator.errors:
-            break
-        assert time.monotonic() < end, f"{protocol} still {run['state']} at {run['step']}"
-        time.sleep(0.1)
-    assert not operator.errors, (protocol, operator.errors[-3:])
-    sse.wait(30)
-    sse.close()
-    return {"id": run_id, "run": run, "sse": sse, "wall_s": time.monotonic() - t0,
-            "lab_s": lab.control.now_s() - lab_t0}
-
-
 @pytest.fixture(scope="module")
 def blank(lab: LabDaemon, operator: CalibrationOperator) -> dict[str, Any]:
     """The whole sequence once per module: the refused dry run, the three calibration runs,
@@ -87,10 +63,10 @@ def blank(lab: LabDaemon, operator: CalibrationOperator) -> dict[str, Any]:
             ("srdf_scan", {"unattended": True}, 1500),
             ("fisheye_calibration", {}, 900),
             ("spectral_throughput", {"standard_lamp": "std_1", "unattended": True}, 600)):
-        got = _run(lab, operator, protocol, params, timeout_s)
+        got = run_attended(lab, operator, protocol, params, timeout_s)
         out["calibrations"][protocol] = got
         assert got["run"]["state"] == "completed", (protocol, got["run"]["failure_reason"])
-    out["substitution"] = sub = _run(lab, operator, "substitution", SUBSTITUTION, 900)
+    out["substitution"] = sub = run_attended(lab, operator, "substitution", SUBSTITUTION, 900)
     out["result"] = (lab.api.get(f"/runs/{sub['id']}/result")
                      if sub["run"]["state"] == "completed" else None)
     # the standard lamp ages while it burns: its present flux says how far its certificate is
