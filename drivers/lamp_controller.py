@@ -93,6 +93,12 @@ class SupplyProtection(LampFault):
     """The supply's own protection (OVP/OCP/OPP/OT) has tripped."""
 
 
+class InterlockOpened(LampFault):
+    """The lamp's current collapsed because its interlock contact was found open while it
+    burned — not the lamp's fault: the relay board's watchdog opened it (the daemon fed it no
+    keep-alive in time), the board lost power, or someone switched it."""
+
+
 class InterlockError(SafetyLimit):
     """The interlock contact could not be switched (or read back): the lamp is not lit, or
     — when opening it failed after the supply stopped answering — may still be lit."""
@@ -520,6 +526,7 @@ class LampController:
         if not at_compliance:
             return
         if r.current_a < self.lamp.open_filament_fraction * r.current_set_a:
+            self._raise_if_interlock_open(r)
             self._emit("fault", f"open filament: {r.current_a:.4g} A of {r.current_set_a:.4g}"
                        f" A set at {r.voltage_v:.4g} V (compliance)",
                        current_a=r.current_a, voltage_v=r.voltage_v)
@@ -579,6 +586,28 @@ class LampController:
                 self._open_interlock_quietly()
 
     # --- interlock ---------------------------------------------------------------------------
+    def _raise_if_interlock_open(self, r: SupplyReading) -> None:
+        """No current at compliance with an interlock: look at the contact before blaming the
+        filament (an open contact looks exactly like an open filament from the supply)."""
+        if self.interlock is None:
+            return
+        try:
+            closed = bool(self.interlock.is_closed())
+        except Exception as exc:  # cannot tell: the supply's picture stands
+            log.warning("%s: could not read the interlock %s back (%s)", self.lamp.name,
+                        self.interlock, exc)
+            return
+        if closed:
+            return
+        self._emit("fault", f"interlock {self.interlock} found open while burning: "
+                   f"{r.current_a:.4g} A of {r.current_set_a:.4g} A", current_a=r.current_a)
+        raise InterlockOpened(
+            f"lamp {self.lamp.name!r}: no current at {r.voltage_v:.4g} V because its interlock "
+            f"contact {self.interlock} was found open while it burned (the lamp is not the "
+            "cause) — the relay board's watchdog opens every contact when the daemon sends no "
+            "keep-alive for watchdog_s (a stalled or overloaded PC: raise [instruments.<board>] "
+            "watchdog_s), or the board lost power", device=self.lamp.name)
+
     def _interlock_closed(self) -> bool:
         assert self.interlock is not None
         try:

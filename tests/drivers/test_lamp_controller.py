@@ -535,6 +535,33 @@ def test_interlock_closes_before_output_on_and_opens_after_off():
     assert lock.log == [True, False]
 
 
+def test_a_contact_found_open_while_burning_is_not_blamed_on_the_filament():
+    """Behind an open interlock the supply sees what an open filament looks like (no current
+    at compliance); the controller reads the contact back before telling anyone to replace a
+    lamp that is fine."""
+    from spherelab.drivers.lamp_controller import InterlockOpened
+
+    lock = MemoryInterlock()
+    ctl, sup, _ = make(interlock=lock)
+    ctl.ramp_to(1.0)
+    lock.closed = False  # the board's watchdog opened every contact
+    sup.open = True  # so no current reaches the lamp
+    with pytest.raises(InterlockOpened, match="relay:3 was found open") as err:
+        ctl.check()
+    assert "watchdog_s" in str(err.value) and not isinstance(err.value, OpenFilament)
+    assert sup.on is False and sup.i_set == 0.0  # ramped down all the same
+
+
+def test_an_open_filament_behind_a_closed_interlock_is_still_an_open_filament():
+    lock = MemoryInterlock()
+    ctl, sup, _ = make(interlock=lock)
+    ctl.ramp_to(1.0)
+    sup.open = True
+    with pytest.raises(OpenFilament, match="replace the lamp"):
+        ctl.check()
+    assert lock.closed is False  # opened after the ramp-down
+
+
 def test_unreachable_supply_is_cut_off_by_the_interlock():
     lock = MemoryInterlock()
     ctl, sup, _ = make(interlock=lock, write_attempts=2)
