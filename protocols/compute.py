@@ -892,6 +892,7 @@ def absolute_result(state: Mapping[str, Any], records: Mapping[str, dict[str, An
     out.update(details)
     ks_method = "fisheye" if ("ks_absolute" in fisheye and ks_source in ("auto", "fisheye")
                               ) else "distribution record"
+    out["ks_source"] = ks_method  # as the substitution's result names it
     out["correction_sources"] = absolute_sources(state, records, dut, ks_method)
     return out
 

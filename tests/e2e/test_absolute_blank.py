@@ -178,6 +178,7 @@ def test_dut_within_0_1_percent_from_measured_records(lab: LabDaemon, blank: dic
           f"{got['F_ref']:.6f} (twin {t['F_ref']:.6f})")
     assert abs(err) < FLUX_REL
     assert ks_method == "fisheye"  # ks_source = "auto" with a calibrated camera
+    assert got["ks_source"] == "fisheye"  # named at the top, as a substitution result does
     # the result names the records the calibration runs produced, by id
     used = got["provenance"]["calibrations"]
     for kind, rec in _produced(lab, blank).items():

@@ -66,6 +66,7 @@ def test_absolute_method_takes_ks_from_the_fisheye_camera(tmp_path):
             err = r["flux_lm"] / truth["lamps"][dut]["flux_lm"] - 1
             print(f"{dut}: ks {r['ks']:.6f} (true {t['ks']:.6f}), flux error {100 * err:+.4f} %")
             assert abs(r["ks"] / t["ks"] - 1) < 5e-4  # the fisheye ks, not the true record
+            assert r["ks_source"] == "fisheye"
             assert abs(err) < 1e-3
     finally:
         lab.close()
