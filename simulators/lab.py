@@ -7,7 +7,9 @@ instrument asking for a value just gets the model evaluated at ``clock.now()``.
 Photometer signal: the radiosity twin's (``sphere_model``, ``radiosity``).  Each lamp is a
 source in the twin — a point source with its intensity distribution at the centre (standard
 lamps, DUTs) or behind the auxiliary baffle (the auxiliary lamp), the external reference's beam
-from its port to the wall it first hits — and the photocurrent is
+through its precision aperture in the port onto the footprint it lights on the wall it first
+hits (rays from the lamp through the aperture, ``radiosity.aperture_beam_rays``) — and the
+photocurrent is
 
     i = C · Σ_lamps ∫ Φe,L(λ, t) · s_rel(λ) · S_L(λ; object) dλ  + dark + noise
 
@@ -268,10 +270,12 @@ class VirtualLab:
         """The lamp as a source in the twin."""
         s = self.sphere
         if isinstance(lamp, ExternalReferenceSource):
-            # the beam enters by its port and deposits its flux where it first hits the wall
+            # the beam passes the precision aperture in its port and lights its footprint on
+            # the wall it first hits (its divergence from the lamp's distance and size)
             origin = s.wall_point(lamp.port_theta_deg, lamp.port_phi_deg)
             target = s.wall_point(lamp.first_hit_theta_deg, lamp.first_hit_phi_deg)
-            return s.beam_response(origin, target)
+            return s.aperture_beam_response(origin, target, lamp.aperture_radius_m,
+                                            lamp.source_distance_m, lamp.source_radius_m)
         position = (0.0, 0.0, 0.0)
         if isinstance(lamp, BeamLamp):
             # the beam's signal is its footprint's K (_beam_factor) times that of the same flux
@@ -437,10 +441,20 @@ class VirtualLab:
         return {**getattr(self, "camera_sims", {}), **getattr(self, "_cameras", {})}
 
     def srdf_ext(self, lamp: ExternalReferenceSource) -> float:
-        """K of the external beam's first hit (empty sphere, λ_ref), the twin's."""
+        """K of the external beam's first reflection (empty sphere, λ_ref), the twin's: the
+        response to its flux spread over the footprint it lights, over the SRDF's mean."""
+        return self._k_of(self._responses[lamp.name])
+
+    def srdf_ext_point(self, lamp: ExternalReferenceSource) -> float:
+        """K where the external beam's axis first hits (a pencil beam along it), the twin's."""
+        s = self.sphere
+        return self._k_of(s.beam_response(
+            s.wall_point(lamp.port_theta_deg, lamp.port_phi_deg),
+            s.wall_point(lamp.first_hit_theta_deg, lamp.first_hit_phi_deg)))
+
+    def _k_of(self, response: Any) -> float:
         ref = np.array([self.sphere.reference_wavelength_nm])
-        per_flux = self.sphere.signal_per_flux(self._responses[lamp.name], 0.0,
-                                               wavelength_nm=ref)[0]
+        per_flux = self.sphere.signal_per_flux(response, 0.0, wavelength_nm=ref)[0]
         return float(per_flux / self.sphere.beam_mean_ref)
 
     # --- names -------------------------------------------------------------------------------
@@ -786,7 +800,7 @@ class VirtualLab:
         """Luminance (cd/m²) of the wall point seen from the centre in direction (θ,φ):
         L = ρ(P)/π · (I_direct(θ,φ)/Rs² + E_ind), E_ind = Φ_in·m_obj·M/(4πRs²) the
         inter-reflected illuminance (M the empty multiplier, first bounce included in M).
-        The auxiliary and external sources add to E_ind only (baffled / beam at one spot).
+        The auxiliary and external sources add to E_ind only (baffled / beam onto one footprint).
         In the scenario's shadows (behind baffles, under the holder) direct light is 0."""
         th, pp = np.broadcast_arrays(np.asarray(theta_deg, float),
                                      np.asarray(phi_deg, float) % 360.0)

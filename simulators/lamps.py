@@ -402,6 +402,13 @@ class ExternalReferenceSource(TungstenLamp):
         # the port the beam enters by: the twin traces it from there to the wall it first hits
         self.port_theta_deg = t.number("port_theta_deg", 90.0, minimum=0.0, maximum=180.0)
         self.port_phi_deg = t.number("port_phi_deg", 225.0, minimum=-360.0, maximum=360.0)
+        # the beam's geometry: the lamp's distance behind the precision aperture and its
+        # emitting radius (0: a point) set the divergence, so the spot the beam lights on the
+        # far wall (K_ext of (3.12) is the SRDF over it); the lab's record states the distance
+        # with ``source_distance_u_m``
+        self.source_distance_m = t.number("source_distance_m", 1.0, exclusive_minimum=0.0)
+        self.source_distance_u_m = t.number("source_distance_u_m", 0.0, minimum=0.0)
+        self.source_radius_m = t.number("source_radius_m", 0.0, minimum=0.0)
         self.ka = t.number("ka", 1.0, exclusive_minimum=0.0)
         self.beta = t.number("beta", 1.0, exclusive_minimum=0.0)
         # the standard uncertainties the lab's records state: the aperture's area from its
@@ -415,6 +422,11 @@ class ExternalReferenceSource(TungstenLamp):
         self.illuminance_lx = t.number("illuminance_lx", exclusive_minimum=0.0)
         self.aperture_area_m2 = t.number("aperture_area_m2", exclusive_minimum=0.0)
         return self.illuminance_lx * self.aperture_area_m2  # (3.10)
+
+    @property
+    def aperture_radius_m(self) -> float:
+        """The precision aperture's radius (a circle of its area)."""
+        return math.sqrt(self.aperture_area_m2 / math.pi)
 
 
 class BeamLamp(TungstenLamp):

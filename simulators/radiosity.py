@@ -30,7 +30,10 @@ a sphere and nothing of ``spherelab.photometry``:
   in the sphere's axes) anywhere inside the sphere. Each cell's direct irradiance
   E_j = I(direction)·cos(incidence)/d² is averaged over sub-cells, with baffle occlusion per
   sub-cell, so the direct flux Σ E_j·A_j is a quadrature of ∫I dΩ whose error shrinks with the
-  sub-cells (``PointSource``; a ``beam`` deposits a collimated flux where it first hits).
+  sub-cells (``PointSource``; a ``beam`` deposits a collimated flux where it first hits; ``rays``
+  spreads a beam of finite cross-section, sampled by equal-flux rays, over the cells each ray
+  first hits — the external source's beam through its precision aperture,
+  ``aperture_beam_rays``, lights its real footprint).
 * **Detector.** The photometer head in its port: irradiance on the port plane,
   Σ_j (B_j/π)·cosθd·cosθj/r²·A_j over the cells inside its field of view (a cone about its
   axis) that it can see past the baffles, sub-sampled like the source term; plus the source's
@@ -92,6 +95,7 @@ __all__ = [
     "Spot",
     "TwinError",
     "Wall",
+    "aperture_beam_rays",
     "lamp_holder",
     "point_kernel",
 ]
@@ -325,6 +329,42 @@ class SourceTerm:
     irradiance: np.ndarray
     detector_direct: float
     flux: float
+
+
+def _sunflower(n: int, radius: float) -> np.ndarray:
+    """``n`` points (n, 2) spread evenly (equal area each) over a disc of ``radius``."""
+    k = np.arange(n) + 0.5
+    r = radius * np.sqrt(k / n)
+    a = k * math.pi * (3.0 - math.sqrt(5.0))  # the golden angle
+    return np.stack([r * np.cos(a), r * np.sin(a)], axis=-1)
+
+
+def aperture_beam_rays(aperture_centre_m: Any, towards_m: Any, aperture_radius_m: float,
+                       source_distance_m: float, source_radius_m: float = 0.0, *,
+                       n_aperture: int = 4096, n_source: int = 16
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Rays (origins, vectors; (n, 3) each, equal flux) of the external source's beam: a lamp
+    of emitting radius ``source_radius_m`` (0: a point) ``source_distance_m`` behind a
+    precision aperture of ``aperture_radius_m`` centred at ``aperture_centre_m``, both square
+    to the axis towards ``towards_m``. Every lamp point sends a ray through every aperture
+    point (the aperture's illuminance taken as uniform, as ka ≈ 1 says), so the beam diverges
+    as the aperture and the lamp's distance set: its spot on the far wall grows with the
+    chord and has a penumbra of the lamp's size."""
+    c = np.asarray(aperture_centre_m, float)
+    axis = np.asarray(towards_m, float) - c
+    axis = axis / np.linalg.norm(axis)
+    if not (aperture_radius_m > 0 and source_distance_m > 0 and source_radius_m >= 0):
+        raise TwinError("the external beam needs an aperture radius > 0, a lamp distance > 0 "
+                        "and a lamp radius ≥ 0 (metres)")
+    u, v = _frame(axis)
+    ap = _sunflower(int(n_aperture), float(aperture_radius_m))
+    src = (_sunflower(int(n_source), float(source_radius_m)) if source_radius_m > 0
+           else np.zeros((1, 2)))
+    aperture = c + ap[:, :1] * u + ap[:, 1:] * v  # (na, 3)
+    lamp = c - source_distance_m * axis + src[:, :1] * u + src[:, 1:] * v  # (ns, 3)
+    vectors = (aperture[None, :, :] - lamp[:, None, :]).reshape(-1, 3)
+    origins = np.broadcast_to(aperture[None, :, :], (lamp.shape[0], *aperture.shape))
+    return np.ascontiguousarray(origins.reshape(-1, 3)), vectors
 
 
 def point_kernel(p_i: np.ndarray, n_i: np.ndarray, p_j: np.ndarray,
@@ -661,6 +701,16 @@ class SphereTwin:
                 raise TwinError(f"{what} lies on baffle {d.baffle.name!r}; move it off the "
                                 f"disc")
 
+    def _check_inside_many(self, p: np.ndarray, what: str) -> None:
+        """``_check_inside`` (the wall allowed) for many points (n, 3) at once."""
+        rr = self.mesh.radius_m
+        bad = np.linalg.norm(p, axis=1) > rr * (1.0 + 1e-9)
+        for d in self.discs:
+            h, x, y = d.local(p)
+            bad |= (np.abs(h) < 1e-9 * rr) & (x * x + y * y <= d.mesh.radius_m**2)
+        if bad.any():
+            self._check_inside(p[int(np.argmax(bad))], what, wall_ok=True)
+
     def source_term(self, source: PointSource) -> SourceTerm:
         """Direct irradiance of a point source on every cell (sub-cell average, baffles
         occlude) and on the detector."""
@@ -698,14 +748,19 @@ class SphereTwin:
 
     def first_hit(self, origin_m: Any, vectors: Any) -> np.ndarray:
         """Index of the first cell (wall or baffle side) hit by rays from ``origin_m`` (inside
-        the sphere or on its wall: a camera or the external beam's port) along ``vectors``
-        (..., 3)."""
-        o = np.asarray(origin_m, float)
-        self._check_inside(o, "the ray origin", wall_ok=True)
+        the sphere or on its wall: a camera or the external beam's port; one point (3,) for
+        every ray, or one per ray (..., 3)) along ``vectors`` (..., 3)."""
         dv = np.asarray(vectors, float)
         dv = dv / np.linalg.norm(dv, axis=-1, keepdims=True)
-        od = dv @ o
-        t_wall = -od + np.sqrt(np.maximum(od**2 - o @ o + self.mesh.radius_m**2, 0.0))
+        o = np.asarray(origin_m, float)
+        if o.ndim == 1:
+            self._check_inside(o, "the ray origin", wall_ok=True)
+        else:
+            self._check_inside_many(o.reshape(-1, 3), "a ray origin")
+        o = np.broadcast_to(o, dv.shape)
+        od = np.sum(dv * o, axis=-1)
+        t_wall = -od + np.sqrt(np.maximum(od**2 - np.sum(o * o, axis=-1)
+                                          + self.mesh.radius_m**2, 0.0))
         hit = self.mesh.cell_of_direction(o + t_wall[..., None] * dv)
         t_best = t_wall
         for b, d in enumerate(self.discs):
@@ -717,20 +772,54 @@ class SphereTwin:
             on = (t > 0) & (t < t_best) & (x * x + y * y < d.mesh.radius_m**2)
             # the side that faces the origin: front (+normal) if the origin is above the plane
             front = ((o - d.centre) @ d.normal) > 0
-            g = self.groups[1 + 2 * b + (0 if front else 1)]
+            cell = np.where(front, self.groups[1 + 2 * b].start,
+                            self.groups[2 + 2 * b].start) + d.mesh.cell_of(
+                np.where(on, x, 0.0), np.where(on, y, 0.0))
             # rays parallel to the disc have no crossing (NaN): they are not `on`; index them at 0
-            cell = g.start + d.mesh.cell_of(np.where(on, x, 0.0), np.where(on, y, 0.0))
             hit = np.where(on, cell, hit)
             t_best = np.where(on, t, t_best)
         return hit
 
     def beam(self, origin_m: Any, direction: Any, flux: float) -> SourceTerm:
         """A narrow collimated beam from ``origin_m``: all its flux lands in the first cell it
-        hits (the external-source port's beam, or one step of an SRDF scan)."""
+        hits (one step of an SRDF scan; the external beam's pencil limit)."""
         k = int(self.first_hit(origin_m, np.asarray(direction, float)[None, :])[0])
         e = np.zeros(self.n_cells)
         e[k] = flux / self.areas_m2[k]
         return SourceTerm(e, 0.0, float(flux))
+
+    def entry_points(self, origins_m: Any, vectors: Any) -> np.ndarray:
+        """Where rays from ``origins_m`` (..., 3; outside the sphere, e.g. in a precision
+        aperture's plane beyond its port, or inside it) along ``vectors`` enter the sphere: the
+        near crossing of its wall for an origin outside, the origin itself inside. The port's
+        rim is not traced: the aperture, not the port, limits the beam."""
+        dv = np.asarray(vectors, float)
+        dv = dv / np.linalg.norm(dv, axis=-1, keepdims=True)
+        o = np.broadcast_to(np.asarray(origins_m, float), dv.shape)
+        rr = self.mesh.radius_m
+        od = np.sum(dv * o, axis=-1)
+        disc = od**2 - np.sum(o * o, axis=-1) + rr**2
+        t_far = -od + np.sqrt(np.maximum(disc, 0.0))
+        if np.any(disc <= 0.0) or np.any(t_far <= 0.0):
+            raise TwinError("a ray of the beam misses the sphere; aim the beam through its port "
+                            "at the wall")
+        t_near = np.maximum(-od - np.sqrt(np.maximum(disc, 0.0)), 0.0)
+        p = o + t_near[..., None] * dv
+        outside = np.sum(o * o, axis=-1) > rr**2
+        # on the wall to rounding: the ray origins first_hit checks
+        p = np.where(outside[..., None], rr * p / np.linalg.norm(p, axis=-1, keepdims=True), p)
+        return p
+
+    def rays(self, origins_m: Any, vectors: Any, flux: float) -> SourceTerm:
+        """A beam of finite cross-section sampled by rays (equal flux each) from ``origins_m``
+        along ``vectors`` (..., 3): each ray's share lands in the first cell it hits inside
+        the sphere (``entry_points``), so the beam lights its real footprint."""
+        dv = np.asarray(vectors, float).reshape(-1, 3)
+        o = np.broadcast_to(np.asarray(origins_m, float), np.asarray(vectors).shape)
+        entry = self.entry_points(o.reshape(-1, 3), dv)
+        hit = self.first_hit(entry, dv)
+        deposited = np.bincount(hit, minlength=self.n_cells) * (float(flux) / hit.size)
+        return SourceTerm(deposited / self.areas_m2, 0.0, float(flux))
 
     # --- for the camera: point-sampled reflectance, visibility, several solves at once -------
     def reflectance_toward(self, u: Any, wavelength_nm: float) -> np.ndarray:

@@ -53,6 +53,7 @@ from .radiosity import (
     SphereTwin,
     Spot,
     Wall,
+    aperture_beam_rays,
 )
 from .scenario import Table
 from .wall_mesh import WallMesh, directions
@@ -340,6 +341,29 @@ class SphereModel:
             self._built.sources[key] = self.response(
                 key, self.twin.beam(o, np.asarray(towards_m, float) - o, 1.0))
         return self._built.sources[key]
+
+    def aperture_beam_response(self, entry_m: Any, towards_m: Any, aperture_radius_m: float,
+                               source_distance_m: float, source_radius_m: float = 0.0
+                               ) -> Response:
+        """The external source's beam through its precision aperture (centred at ``entry_m``,
+        the port; the lamp ``source_distance_m`` behind it) aimed at ``towards_m``: its flux
+        spread over the cells its footprint covers (``radiosity.aperture_beam_rays``)."""
+        o = np.asarray(entry_m, float)
+        t = np.asarray(towards_m, float)
+        key = ("aperture beam", tuple(o.tolist()), tuple(t.tolist()), float(aperture_radius_m),
+               float(source_distance_m), float(source_radius_m))
+        if key not in self._built.sources:
+            self._built.sources[key] = self.response(key, self.aperture_beam_term(
+                o, t, aperture_radius_m, source_distance_m, source_radius_m))
+        return self._built.sources[key]
+
+    def aperture_beam_term(self, entry_m: Any, towards_m: Any, aperture_radius_m: float,
+                           source_distance_m: float, source_radius_m: float = 0.0,
+                           flux: float = 1.0) -> SourceTerm:
+        """The source term of ``aperture_beam_response`` (``flux`` deposited in all)."""
+        origins, vectors = aperture_beam_rays(entry_m, towards_m, aperture_radius_m,
+                                              source_distance_m, source_radius_m)
+        return self.twin.rays(origins, vectors, flux)
 
     def signal_per_flux(self, response: Response, absorption: float, *,
                         wavelength_nm: np.ndarray | None = None) -> np.ndarray:

@@ -116,7 +116,8 @@ def absolute_truth(lab: VirtualLab, dut: str, source: str) -> dict[str, float]:
         "beta": ext.beta,
         "cv": cv,
         "cross_term": cv / (ks * ext.ka * alpha * f_dut / (ext.beta * f_ref)) - 1.0,
-        "srdf_ext": lab.srdf_ext(ext),
+        "srdf_ext": lab.srdf_ext(ext),  # over the footprint the beam lights
+        "srdf_ext_point": lab.srdf_ext_point(ext),  # a pencil beam along its axis
         "illuminance_reading_lx": reading_lx,
         "aperture_area_m2": ext.aperture_area_m2,
         "flux_ref_lm": flux_ref,
@@ -305,6 +306,12 @@ def calibration_records(lab: VirtualLab) -> dict[str, dict[str, Any]]:
             "kind": "external_aperture", "provenance": _provenance(lab), "source": name,
             "area_m2": ext.aperture_area_m2, "u_area_m2": ext.aperture_area_u_m2,
             "ka": ext.ka, "u_ka": ext.ka_u, "beta": ext.beta, "u_beta": ext.beta_u,
+            # the set-up's geometry (the drawing): the port the beam enters by, the lamp's
+            # distance behind the aperture and its emitting radius — its footprint follows
+            "port_theta_deg": ext.port_theta_deg, "port_phi_deg": ext.port_phi_deg,
+            "source_distance_m": ext.source_distance_m,
+            "u_source_distance_m": ext.source_distance_u_m,
+            "source_radius_m": ext.source_radius_m,
         }
     return records
 
