@@ -347,10 +347,13 @@ def intrinsics_pointing_deg(cam: Mapping[str, Any] | None, warnings: list[str]) 
 
 def ks_component(fac: Mapping[str, Any], records: Mapping[str, dict[str, Any]], dut: str,
                  k_map: np.ndarray, warnings: list[str], *, cert_name: str | None = None,
-                 srdf_ext: float | None = None, trials: int = 20_000) -> FactorUncertainty:
+                 srdf_ext: float | None = None, ext_area: Mapping[str, Any] | None = None,
+                 trials: int = 20_000) -> FactorUncertainty:
     """u(ks) by Monte Carlo over (3.5)/(3.12) from the SRDF's per-cell uncertainties and the
     DUT distribution's (goniophotometer record, or the fisheye method's camera noise,
-    intrinsics, indirect level and hidden-cell fill)."""
+    intrinsics, indirect level and hidden-cell fill).  For (3.12), ``ext_area`` (the first
+    hit's ``theta_deg``, ``phi_deg``, ``radius_deg`` and ``u_radius_deg``) gives K_ext's u
+    (:func:`srdf_ext_uncertainty`)."""
     inputs = fac["ks_inputs"]
     srdf = records.get("srdf")
     u_srdf = _warned(srdf, SRDF_U_FIELDS, DEFAULT_SRDF_U, "SRDF per-cell uncertainty",
@@ -369,7 +372,13 @@ def ks_component(fac: Mapping[str, Any], records: Mapping[str, dict[str, Any]], 
                                   "standard lamp's relative intensity distribution", warnings)
     else:
         kw["srdf_ext"] = srdf_ext
-        kw["u_srdf_ext"] = float(np.mean(np.asarray(u_srdf, float)))
+        if ext_area is None:
+            kw["u_srdf_ext"] = float(np.mean(np.asarray(u_srdf, float)))
+        else:
+            kw["u_srdf_ext"] = srdf_ext_uncertainty(
+                inputs["theta_deg"], inputs["phi_deg"], k_map, u_srdf, kw["srdf_resolution_deg"],
+                float(ext_area["theta_deg"]), float(ext_area["phi_deg"]),
+                float(ext_area["radius_deg"]), float(ext_area.get("u_radius_deg", 0.0)))
     if "fisheye" in inputs:
         fe = inputs["fisheye"] or {}
         dist = fe.get("distribution") or {}
@@ -804,6 +813,10 @@ def absolute_result(state: Mapping[str, Any], records: Mapping[str, dict[str, An
     hit = (float(p["first_hit_theta_deg"]), float(p["first_hit_phi_deg"]))
     k_point = srdf_at(theta, phi, k_map, *hit)
     hit_radius = first_hit_radius_deg(p)
+    u_hit_radius = 0.0
+    if hit_radius is None:  # the default: the footprint the set-up's geometry gives
+        footprint = beam_footprint(records, hit, warnings)
+        hit_radius, u_hit_radius = footprint if footprint is not None else (0.0, 0.0)
     k_ext = srdf_cap_mean(theta, phi, k_map, *hit, hit_radius) if hit_radius > 0 else k_point
     ks_source = str(p.get("ks_source", "auto"))
     fisheye = (state.get("duts", {}).get(dut) or {}).get("fisheye") or {}
@@ -847,7 +860,9 @@ def absolute_result(state: Mapping[str, Any], records: Mapping[str, dict[str, An
     cal = state.get("calibration_source") or {}
     cal_cert = (None if cal.get("kind") in ("planck", "measured")
                 else f"standard_lamp.{cal.get('lamp')}")
-    ks_u = ks_component(fac, records, dut, k_map, warnings, srdf_ext=k_ext)
+    ks_u = ks_component(fac, records, dut, k_map, warnings, srdf_ext=k_ext, ext_area={
+        "theta_deg": hit[0], "phi_deg": hit[1], "radius_deg": hit_radius,
+        "u_radius_deg": u_hit_radius})
     f_u = f_component(fac, records, dut, warnings, cert_name=cal_cert)
     alpha_u = alpha_v_uncertainty(a_empty, a_dut,
                                   drift_rel=float(p.get("aux_lamp_drift_rel", 0.0002)),
@@ -884,7 +899,8 @@ def absolute_result(state: Mapping[str, Any], records: Mapping[str, dict[str, An
         "efficacy_lm_per_w": float(luminous_efficacy(flux, power_w)), "power_w": power_w,
         "ks": float(ks), "alpha_v": float(alpha), "F": f_dut, "F_ref": f_ref, "ka": ka,
         "beta": beta, "srdf_ext": k_ext, "srdf_ext_point": k_point,
-        "first_hit_radius_deg": hit_radius, "cv": float(cv), "cct_k": float(col.cct_k),
+        "first_hit_radius_deg": hit_radius, "first_hit_radius_u_deg": u_hit_radius,
+        "cv": float(cv), "cct_k": float(col.cct_k),
         "uncertainty": budget.to_dict(),
     }
     out.update({"duv": float(col.duv), "chromaticity_xy": [float(col.x), float(col.y)],
@@ -1126,11 +1142,155 @@ def srdf_cap_mean(theta_deg: np.ndarray, phi_deg: np.ndarray, srdf: np.ndarray, 
     return float((k * w).sum() / w.sum())
 
 
-def first_hit_radius_deg(parameters: Mapping[str, Any]) -> float:
+def first_hit_radius_deg(parameters: Mapping[str, Any]) -> float | None:
     """The angular radius, seen from the sphere's centre, of the reference beam's
-    first-reflection area (``first_hit_radius_deg``; 0: a pencil beam, the SRDF at the hit)."""
-    radius = float(parameters.get("first_hit_radius_deg") or 0.0)
-    if not 0.0 <= radius < 90.0:
+    first-reflection area as the run asks for it (``first_hit_radius_deg``): None for the
+    default (any value < 0, or none given), the footprint the set-up's geometry gives
+    (:func:`beam_footprint`); 0 a pencil beam, the SRDF at the first hit; > 0 that radius."""
+    value = parameters.get("first_hit_radius_deg")
+    radius = -1.0 if value is None else float(value)
+    if radius < 0.0:
+        return None
+    if not radius < 90.0:
         raise StepFailed(f"first_hit_radius_deg = {radius:g}: give the beam footprint's "
-                         "angular radius in degrees, 0 ≤ r < 90 (0 = a pencil beam)")
+                         "angular radius in degrees, 0 ≤ r < 90 (0 = a pencil beam; < 0, the "
+                         "default: from the external_aperture record's geometry)")
     return radius
+
+
+def footprint_radius_deg(sphere_radius_m: float, port: tuple[float, float],
+                         hit: tuple[float, float], aperture_radius_m: float,
+                         beam_half_angle_deg: float) -> float:
+    """The angular radius (from the sphere's centre) of the cap with the area of the external
+    beam's first-reflection footprint.  The beam leaves the precision aperture (radius a, in
+    the port) diverging by the half-angle α and crosses the chord L = 2R·sin(Δ/2) to the
+    first hit, Δ the angle between port and hit seen from the centre; its cross-section there
+    has the radius r = a + L·tan α, and it meets the wall at the incidence i = 90° − Δ/2, so
+    the footprint is an ellipse of area π·r²/cos i.  The cap of that area:
+    sin(ρ/2) = r / (2R·√(sin(Δ/2)))."""
+    rs = float(sphere_radius_m)
+    cos_delta = float(np.clip(_unit(*port) @ _unit(*hit), -1.0, 1.0))
+    half = 0.5 * math.acos(cos_delta)
+    if not half > 1e-6:
+        raise StepFailed("the external beam's port and first hit coincide; give the port's "
+                         "position (port_theta_deg, port_phi_deg) on the external_aperture "
+                         "record")
+    chord = 2.0 * rs * math.sin(half)
+    r = float(aperture_radius_m) + chord * math.tan(math.radians(float(beam_half_angle_deg)))
+    s = r / (2.0 * rs * math.sqrt(math.sin(half)))
+    if not s < 1.0:
+        raise StepFailed(f"the external beam's footprint (radius {r:.3g} m) is larger than "
+                         f"the {rs:g} m sphere; check the external_aperture record's geometry")
+    return math.degrees(2.0 * math.asin(s))
+
+
+def _unit(theta_deg: float, phi_deg: float) -> np.ndarray:
+    t, f = math.radians(theta_deg), math.radians(phi_deg)
+    return np.array([math.sin(t) * math.cos(f), math.sin(t) * math.sin(f), math.cos(t)])
+
+
+FOOTPRINT_FIELDS = ("port_theta_deg", "port_phi_deg")
+DEFAULT_FOOTPRINT_U_REL = 0.1  # the footprint's size when the record states no u of it
+
+
+def beam_footprint(records: Mapping[str, dict[str, Any]], hit: tuple[float, float],
+                   warnings: list[str]) -> tuple[float, float] | None:
+    """The external beam's first-reflection area from what the lab has on record: the
+    ``external_aperture`` record's aperture area (a circle of radius a), its port
+    (``port_theta_deg``, ``port_phi_deg``) and the beam's divergence (``beam_half_angle_deg``,
+    or the lamp's distance behind the aperture ``source_distance_m``: tan α = a/D), the
+    ``sphere_geometry`` record's radius; (radius, u(radius)) in degrees by
+    :func:`footprint_radius_deg`.  u from the record's ``u_source_distance_m`` /
+    ``u_beam_half_angle_deg`` and ``u_area_m2``, and the lamp's size (``source_radius_m``, a
+    penumbra of half-width s·L/D about the edge, rectangular).  None (with a warning) when
+    the records lack the geometry: K_ext is then the point value."""
+    ap = records.get("external_aperture") or {}
+    geometry = records.get("sphere_geometry") or {}
+    missing = [k for k in FOOTPRINT_FIELDS if ap.get(k) is None]
+    if ap.get("beam_half_angle_deg") is None and ap.get("source_distance_m") is None:
+        missing.append("source_distance_m (or beam_half_angle_deg)")
+    if ap.get("area_m2") is None:
+        missing.append("area_m2")
+    if geometry.get("radius_m") is None:
+        missing.append("the sphere_geometry record's radius_m")
+    if missing:
+        warnings.append("K_ext (3.12): the external_aperture record gives no "
+                        + ", ".join(missing) + "; K_ext is the SRDF at the first hit (a pencil "
+                        "beam): store the set-up's geometry or give first_hit_radius_deg")
+        return None
+    rs = float(geometry["radius_m"])
+    port = (float(ap["port_theta_deg"]), float(ap["port_phi_deg"]))
+    area = float(ap["area_m2"])
+    a = math.sqrt(area / math.pi)
+    u_a = a * float(ap.get("u_area_m2") or 0.0) / (2.0 * area)
+    distance = None
+    if ap.get("beam_half_angle_deg") is not None:
+        alpha = float(ap["beam_half_angle_deg"])
+        u_alpha = ap.get("u_beam_half_angle_deg")
+
+        def rho(a_: float, alpha_: float) -> float:
+            return footprint_radius_deg(rs, port, hit, a_, alpha_)
+    else:
+        distance = float(ap["source_distance_m"])
+        if not distance > 0:
+            raise StepFailed(f"external_aperture: source_distance_m = {distance:g}; give the "
+                             "lamp's distance behind the precision aperture in metres (> 0)")
+        alpha = math.degrees(math.atan(a / distance))
+        u_d = ap.get("u_source_distance_m")
+        # α = atan(a/D): u(α) from u(D); a larger aperture widens α too (below)
+        u_alpha = None if u_d is None else math.degrees(a * float(u_d) / (distance**2 + a * a))
+
+        def rho(a_: float, alpha_: float) -> float:
+            return footprint_radius_deg(rs, port, hit, a_, alpha_ + math.degrees(
+                math.atan(a_ / distance)) - alpha)
+    radius = rho(a, alpha)
+    parts = []
+    if u_alpha is None:
+        warnings.append("external_aperture: the record states no u of the beam's divergence "
+                        "(u_source_distance_m or u_beam_half_angle_deg); the footprint's "
+                        f"radius taken to {DEFAULT_FOOTPRINT_U_REL:.0%}")
+        parts.append(DEFAULT_FOOTPRINT_U_REL * radius)
+    elif float(u_alpha) > 0:
+        d = float(u_alpha)
+        lo = max(alpha - d, 0.0)
+        parts.append((rho(a, alpha + d) - rho(a, lo)) / (alpha + d - lo) * d)
+    if u_a > 0:
+        parts.append((rho(a + u_a, alpha) - rho(a - u_a, alpha)) / 2.0)
+    source_radius = float(ap.get("source_radius_m") or 0.0)
+    if source_radius > 0 and distance is not None:
+        # a lamp of radius s blurs the footprint's edge by ±s·L/D (a penumbra) about the
+        # point-lamp edge the closed form takes: that spread of r, rectangular
+        half = 0.5 * math.acos(float(np.clip(_unit(*port) @ _unit(*hit), -1.0, 1.0)))
+        w = source_radius * 2.0 * rs * math.sin(half) / distance
+        parts.append(footprint_radius_deg(rs, port, hit, a + w / math.sqrt(3.0), alpha)
+                     - footprint_radius_deg(rs, port, hit, a, alpha))
+    return radius, float(math.hypot(*parts)) if parts else 0.0
+
+
+def srdf_ext_uncertainty(theta_deg: np.ndarray, phi_deg: np.ndarray, srdf: np.ndarray,
+                         u_srdf: Any, resolution_deg: float, theta: float, phi: float,
+                         radius_deg: float, u_radius_deg: float = 0.0) -> float:
+    """u(K_ext) for (3.12): the SRDF's per-cell uncertainty over the first-reflection cap
+    (its solid-angle mean, averaged down over the scan cells of ``resolution_deg`` the cap
+    holds: their errors are independent), or at the point for a pencil beam; plus the
+    footprint size's, |∂K_ext/∂ρ|·u(ρ) by a difference over ±max(u(ρ), one grid step)."""
+    u_map = np.broadcast_to(np.asarray(u_srdf, float), np.shape(srdf))
+    if radius_deg > 0:
+        u_cells = srdf_cap_mean(theta_deg, phi_deg, u_map, theta, phi, radius_deg)
+        cap_sr = 2.0 * math.pi * (1.0 - math.cos(math.radians(radius_deg)))
+        blocks = cap_sr / math.radians(max(float(resolution_deg), 1e-6)) ** 2
+        u_cells /= math.sqrt(max(blocks, 1.0))
+    else:
+        u_cells = srdf_at(theta_deg, phi_deg, u_map, theta, phi)
+    u_size = 0.0
+    if u_radius_deg > 0:
+        step = float(np.max(np.abs(np.diff(np.asarray(theta_deg, float)))))
+        d = max(float(u_radius_deg), step)
+        lo, hi = max(radius_deg - d, 0.0), radius_deg + d
+
+        def k(r: float) -> float:
+            return (srdf_cap_mean(theta_deg, phi_deg, srdf, theta, phi, r) if r > 0
+                    else srdf_at(theta_deg, phi_deg, srdf, theta, phi))
+
+        u_size = abs(k(hi) - k(lo)) / (hi - lo) * float(u_radius_deg)
+    return float(math.hypot(u_cells, u_size))

@@ -466,9 +466,30 @@ def _external_aperture(payload: Any) -> dict[str, Any]:
     u_ka = _std_u(p, "u_ka", ka, 0.05, "the factor's own units")
     beta = _near_one(p, "beta", "β")
     u_beta = _std_u(p, "u_beta", beta, 0.05, "the factor's own units")
+    # optional: the set-up's geometry, from which K_ext's first-reflection area follows
+    # (the port the beam enters by; the lamp's distance behind the aperture or the beam's
+    # half-angle; the lamp's emitting radius)
+    geometry: dict[str, float | None] = {}
+    for key in ("port_theta_deg", "port_phi_deg"):
+        geometry[key] = p.number(key, positive=False, required=False)
+    th = geometry["port_theta_deg"]
+    if th is not None and not 0.0 <= th <= 180.0:
+        p.fail("payload.port_theta_deg", f"{th} is no zenith angle; give 0–180°")
+    geometry["source_distance_m"] = p.number("source_distance_m", required=False)
+    half = p.number("beam_half_angle_deg", positive=False, required=False)
+    if half is not None and not 0.0 <= half < 45.0:
+        p.fail("payload.beam_half_angle_deg", f"{half}° is no beam's divergence; give the "
+               "half-angle in degrees, 0 ≤ α < 45")
+    geometry["beam_half_angle_deg"] = half
+    for key in ("u_source_distance_m", "u_beam_half_angle_deg", "source_radius_m"):
+        v = p.number(key, positive=False, required=False)
+        if v is not None and v < 0:
+            p.fail(f"payload.{key}", "must be ≥ 0")
+        geometry[key] = v
     p.done()
     return {"area_m2": area, "u_area_m2": u_area, "ka": ka, "u_ka": u_ka, "beta": beta,
-            "u_beta": u_beta, "source": p.payload.get("source")}
+            "u_beta": u_beta, "source": p.payload.get("source"),
+            **{k: v for k, v in geometry.items() if v is not None}}
 
 
 def _reference_photometer(payload: Any) -> dict[str, Any]:

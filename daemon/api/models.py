@@ -537,12 +537,15 @@ class DutResult(BaseModel):
     ka: float | None = Field(None, description="aperture correction (3.11)")
     beta: float | None = Field(None, description="β of (3.11)")
     srdf_ext: float | None = Field(None, description="K_ext of (3.12): the SRDF's mean over "
-                                   "the reference beam's first-reflection area (at its centre "
-                                   "when first_hit_radius_deg is 0)")
+                                   "the reference beam's first-reflection area (by default "
+                                   "the footprint the external_aperture record's geometry "
+                                   "gives; at its centre when first_hit_radius_deg is 0)")
     srdf_ext_point: float | None = Field(None, description="the SRDF at the first hit's centre "
                                          "alone (beside K_ext, for comparison)")
     first_hit_radius_deg: float | None = Field(None, description="angular radius of the first-"
                                                "reflection area K_ext is averaged over")
+    first_hit_radius_u_deg: float | None = Field(None, description="its standard uncertainty "
+                                                 "(from the set-up's geometry; 0 when given)")
     reference: str | None = Field(None, description="self-absorption reference object")
     power_w: float | None = Field(None, description="mean electrical power P = V·I over the "
                                   "supply readbacks, W")

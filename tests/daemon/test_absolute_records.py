@@ -34,7 +34,19 @@ def test_valid_records_pass_with_a_summary():
     assert h["responsivity_a_per_lx"] == 1e-9 and h["instrument"] == "reference_photometer"
 
 
+def test_the_aperture_record_may_state_the_beams_geometry():
+    geometry = {"port_theta_deg": 90.0, "port_phi_deg": -135.0, "source_distance_m": 0.5,
+                "u_source_distance_m": 0.002, "source_radius_m": 0.003}
+    s = validate_payload("external_aperture", {**APERTURE, **geometry})
+    assert {k: s[k] for k in geometry} == geometry
+    assert "source_distance_m" not in validate_payload("external_aperture", APERTURE)
+
+
 @pytest.mark.parametrize(("change", "field"), [
+    ({"source_distance_m": 0.0}, "payload.source_distance_m"),
+    ({"port_theta_deg": 270.0}, "payload.port_theta_deg"),
+    ({"beam_half_angle_deg": 60.0}, "payload.beam_half_angle_deg"),
+    ({"u_source_distance_m": -0.1}, "payload.u_source_distance_m"),
     ({"area_m2": 1000.0}, "payload.area_m2"),            # mm², not m²
     ({"ka": 99.95}, "payload.ka"),                       # a percentage
     ({"beta": None}, "payload.beta"),

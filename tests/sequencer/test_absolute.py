@@ -35,6 +35,13 @@ def test_absolute_method_within_0_1_percent(tmp_path):
             # (3.12) on the 1° record grid against the twin's signal ratio: the record is the
             # twin's piecewise-constant K resampled, so a narrow DUT's ∫K·I differs by ~2e-4
             assert abs(r["ks"] / t["ks"] - 1) < 3e-4
+            # K_ext by default over the beam's footprint from the set-up's geometry (the
+            # records' aperture, port, lamp distance): the twin's beam lights the same area
+            print(f"  K_ext {r['srdf_ext']:.6f} over {r['first_hit_radius_deg']:.2f}° (twin "
+                  f"{t['srdf_ext']:.6f}); point {r['srdf_ext_point']:.6f} (twin "
+                  f"{t['srdf_ext_point']:.6f})")
+            assert r["first_hit_radius_deg"] > 0
+            assert abs(r["srdf_ext"] / t["srdf_ext"] - 1) < 5e-5
             assert abs(r["alpha_v"] / t["alpha_v"] - 1) < 5e-4
             assert abs(r["F"] / t["F_dut"] - 1) < 5e-4
             # Ev measured with the reference photometer (noise, dark): Φ_ref within its type A
