@@ -814,9 +814,12 @@ def absolute_result(state: Mapping[str, Any], records: Mapping[str, dict[str, An
     k_point = srdf_at(theta, phi, k_map, *hit)
     hit_radius = first_hit_radius_deg(p)
     u_hit_radius = 0.0
+    k_ext_records: list[str] = []
     if hit_radius is None:  # the default: the footprint the set-up's geometry gives
         footprint = beam_footprint(records, hit, warnings)
         hit_radius, u_hit_radius = footprint if footprint is not None else (0.0, 0.0)
+        if footprint is not None:
+            k_ext_records = ["external_aperture", "sphere_geometry"]
     k_ext = srdf_cap_mean(theta, phi, k_map, *hit, hit_radius) if hit_radius > 0 else k_point
     ks_source = str(p.get("ks_source", "auto"))
     fisheye = (state.get("duts", {}).get(dut) or {}).get("fisheye") or {}
@@ -908,7 +911,8 @@ def absolute_result(state: Mapping[str, Any], records: Mapping[str, dict[str, An
     out.update(details)
     ks_method = "fisheye" if ("ks_absolute" in fisheye and ks_source in ("auto", "fisheye")
                               ) else "distribution record"
-    out["correction_sources"] = absolute_sources(state, records, dut, ks_method)
+    out["correction_sources"] = absolute_sources(state, records, dut, ks_method,
+                                                 k_ext_records)
     return out
 
 
@@ -1069,9 +1073,13 @@ def substitution_sources(state: Mapping[str, Any], records: Mapping[str, dict[st
 
 
 def absolute_sources(state: Mapping[str, Any], records: Mapping[str, dict[str, Any]],
-                     dut: str, ks_method: str) -> dict[str, Any]:
-    """Per correction (and Φ_ref) the records and this run's measurements it came from."""
+                     dut: str, ks_method: str, k_ext_records: Iterable[str] = ()
+                     ) -> dict[str, Any]:
+    """Per correction (and Φ_ref) the records and this run's measurements it came from;
+    ``k_ext_records`` the records K_ext's first-reflection area was sized from."""
     ks = _ks_sources(state, records, dut, ks_method, ["srdf", f"distribution.{dut}"])
+    named = {r["record"] for r in ks["records"]}
+    ks["records"] += _records_used(records, [n for n in k_ext_records if n not in named])
     cal = state.get("calibration_source") or {}
     ref_records = ([] if cal.get("kind") in ("planck", "measured")
                    else [f"standard_lamp.{cal.get('lamp')}"])

@@ -41,7 +41,9 @@ _CERTIFICATES = ("standard_lamp.", "photometer_s_rel", "spectrometer_certificate
 # records part certificate, part the lab's own characterisation: written in both modes; the
 # characterised values here are the twin's (labelled so), the certified ones say so per field
 _MIXED = {"external_aperture": {"area_m2": CERTIFICATE_LABEL, "ka": TRUTH_LABEL,
-                                "beta": TRUTH_LABEL}}
+                                "beta": TRUTH_LABEL, "port_theta_deg": DRAWING_LABEL,
+                                "port_phi_deg": DRAWING_LABEL, "source_distance_m": DRAWING_LABEL,
+                                "source_radius_m": DRAWING_LABEL}}
 
 
 def _base_provenance(lab: VirtualLab) -> dict[str, Any]:

@@ -42,6 +42,8 @@ def test_absolute_method_within_0_1_percent(tmp_path):
                   f"{t['srdf_ext_point']:.6f})")
             assert r["first_hit_radius_deg"] > 0
             assert abs(r["srdf_ext"] / t["srdf_ext"] - 1) < 5e-5
+            assert {"external_aperture", "sphere_geometry"} <= {
+                x["record"] for x in r["correction_sources"]["ks"]["records"]}
             assert abs(r["alpha_v"] / t["alpha_v"] - 1) < 5e-4
             assert abs(r["F"] / t["F_dut"] - 1) < 5e-4
             # Ev measured with the reference photometer (noise, dark): Φ_ref within its type A
