@@ -215,17 +215,23 @@ def _make_server(config: Any, service: Any, app: Any, notify: SdNotify,
     return DaemonServer(config)
 
 
-def _load_sequencer(station: Any) -> tuple[Any, Any, Any]:
+def _load_sequencer(station: Any, realtime_priority: int | None = None
+                    ) -> tuple[Any, Any, Any]:
     """The sequencer as executor on the station ``build_station`` connects, the catalogue of
     the definitions it runs (what the API describes and validates against), and that running
-    station.  An instrument that does not answer raises (the caller says which)."""
+    station.  An instrument that does not answer raises (the caller says which).  Its
+    sampling runs SCHED_FIFO at ``realtime_priority`` (default ``[station]
+    realtime_priority``; 0 off) when the process may (decision 0019)."""
     from spherelab.protocols.catalogue import Catalogue
 
     from .instruments import build_station
     from .sequencer import Sequencer
 
     running = build_station(station.path, connect=True)
-    sequencer = Sequencer(running, lamp_busy=station.lamp_busy)
+    if realtime_priority is None:
+        realtime_priority = station.realtime_priority
+    sequencer = Sequencer(running, lamp_busy=station.lamp_busy,
+                          realtime_priority=realtime_priority)
     return sequencer, Catalogue(sequencer.definitions), running
 
 
@@ -375,7 +381,8 @@ def _serve_with_front(args: argparse.Namespace, notify: SdNotify, stops: StopSig
         "port": args.port,
     })
     try:
-        executor, catalogue, running = _load_sequencer(station)
+        executor, catalogue, running = _load_sequencer(
+            station, getattr(args, "realtime_priority", None))
     except Exception as exc:  # an instrument that does not answer: say which, let systemd retry
         print(f"spherelab serve: cannot start the sequencer: {mask_secrets(str(exc))}",
               file=sys.stderr)
@@ -545,6 +552,17 @@ def _db_args(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _realtime_priority(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if not 0 <= value <= 99:
+        raise argparse.ArgumentTypeError(f"{text!r}: give 1…99 (SCHED_FIFO), or 0 for the "
+                                         "normal scheduler")
+    return value
+
+
 def register(subparsers: Any) -> None:
     from .storage import ROLES
 
@@ -553,6 +571,12 @@ def register(subparsers: Any) -> None:
     p.add_argument("--host", default=DEFAULT_HOST, help=f"bind address (default {DEFAULT_HOST})")
     p.add_argument(
         "--port", type=int, default=DEFAULT_PORT, help=f"TCP port (default {DEFAULT_PORT})"
+    )
+    p.add_argument(
+        "--realtime-priority", type=_realtime_priority, default=None, metavar="N",
+        help="SCHED_FIFO priority of the sequencer's sampling, 1-99, 0 = the normal scheduler "
+        "(default: the station file's [station] realtime_priority, else 10; the service needs "
+        "LimitRTPRIO= at least N, decision 0019)",
     )
     _db_args(p)
     p.set_defaults(func=cmd_serve)

@@ -4,7 +4,8 @@ TOML, in the format of ``docs/station-file.md``::
 
     [station]            name = "sphere-1"                    (optional)
                          id = "sphere-1"  (required when the database is shared: PostgreSQL),
-                         heartbeat_s = 5, lamp_busy = "wait" | "refuse"
+                         heartbeat_s = 5, lamp_busy = "wait" | "refuse",
+                         realtime_priority = 10 (SCHED_FIFO of the sampling; 0 = off)
     [simulator]          control = "http://127.0.0.1:PORT"    (virtual lab only)
     [clock]              time_scale = 600, epoch_unix = 1.7e9
     [instruments.NAME]   driver = "…", transport = "serial:///dev/ttyUSB0?baud=9600", role, …
@@ -83,6 +84,10 @@ _NAME_RE = re.compile(r"^[A-Za-z0-9_.-]{1,100}$")
 _STATION_ID_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 LAMP_BUSY_POLICIES = ("wait", "refuse")
 DEFAULT_HEARTBEAT_S = 5.0
+# SCHED_FIFO priority of the sequencer's sampling (daemon/realtime.py, decision 0019; kept in
+# step with realtime.DEFAULT_PRIORITY, config does not import it); 0 samples normally
+DEFAULT_REALTIME_PRIORITY = 10
+MAX_REALTIME_PRIORITY = 99  # Linux's SCHED_FIFO range is 1…99
 
 
 @dataclass(frozen=True)
@@ -143,6 +148,7 @@ class StationConfig:
     id: str | None = None
     heartbeat_s: float = DEFAULT_HEARTBEAT_S
     lamp_busy: str = "wait"  # a standard lamp another station has out: wait for it, or refuse
+    realtime_priority: int = DEFAULT_REALTIME_PRIORITY  # the sampling's SCHED_FIFO; 0 = off
 
     def station_id(self, db_url: str | None) -> str:
         """The id this station writes as on ``db_url``: ``[station] id``; on a database of its
@@ -342,9 +348,9 @@ def check_station(path: Path | str) -> tuple[StationConfig | None, list[ConfigPr
         c.add(("station", "name"), "must be a non-empty string")
         name = path.stem
     for key in station:
-        if key not in ("name", "id", "heartbeat_s", "lamp_busy"):
+        if key not in ("name", "id", "heartbeat_s", "lamp_busy", "realtime_priority"):
             c.add(("station", key), "unknown key; [station] takes name, id, heartbeat_s, "
-                  "lamp_busy")
+                  "lamp_busy, realtime_priority")
     station_id = station.get("id")
     if station_id is not None and (not isinstance(station_id, str)
                                    or not _STATION_ID_RE.match(station_id)):
@@ -362,6 +368,13 @@ def check_station(path: Path | str) -> tuple[StationConfig | None, list[ConfigPr
               "standard lamp another station has out) or \"refuse\" (it fails, naming the "
               "holder)")
         lamp_busy = "wait"
+    realtime_priority = station.get("realtime_priority", DEFAULT_REALTIME_PRIORITY)
+    if (isinstance(realtime_priority, bool) or not isinstance(realtime_priority, int)
+            or not 0 <= realtime_priority <= MAX_REALTIME_PRIORITY):
+        c.add(("station", "realtime_priority"), f"{realtime_priority!r}: give the SCHED_FIFO "
+              f"priority of the sequencer's sampling, 1…{MAX_REALTIME_PRIORITY} (the service "
+              "needs LimitRTPRIO= at least that), or 0 to sample under the normal scheduler")
+        realtime_priority = DEFAULT_REALTIME_PRIORITY
 
     sim = table("simulator")
     control = sim.get("control")
@@ -522,6 +535,7 @@ def check_station(path: Path | str) -> tuple[StationConfig | None, list[ConfigPr
         id=station_id,
         heartbeat_s=heartbeat_s or DEFAULT_HEARTBEAT_S,
         lamp_busy=str(lamp_busy),
+        realtime_priority=int(realtime_priority),
     )
     return cfg, sorted(c.problems, key=lambda p: p.line or 0)
 

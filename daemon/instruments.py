@@ -34,6 +34,7 @@ from spherelab.protocols.instruments import Instruments
 
 from .config import StationConfigError
 from .last_known import LastKnown
+from .realtime import lent
 
 
 def station_clock(time_scale: float = 1.0, epoch_unix: float | None = None) -> StationClock:
@@ -59,7 +60,8 @@ class OnWorker:
     def __getattr__(self, name: str) -> Any:
         target, worker = self._target, self._worker
         if isinstance(getattr(type(target), name, None), property):
-            return worker.run(getattr, target, name)  # a property may talk to the device
+            with lent(getattr(worker, "native_id", None)):  # a property may talk to the device
+                return worker.run(getattr, target, name)
         cached = self._methods.get(name)
         if cached is not None:
             return cached
@@ -70,7 +72,9 @@ class OnWorker:
         on_result = self._on_result
 
         def call(*args: Any, **kwargs: Any) -> Any:
-            result = worker.run(value, *args, **kwargs)
+            # from the sequencer's real-time sampling: the worker does the I/O at its priority
+            with lent(getattr(worker, "native_id", None)):
+                result = worker.run(value, *args, **kwargs)
             if on_result is not None:
                 try:
                     on_result(name, result)

@@ -26,10 +26,12 @@ class InstrumentWorker:
             max_workers=1, thread_name_prefix=f"instrument-{name}"
         )
         self._thread_id: int | None = None
+        self.native_id: int | None = None  # the kernel's id of its thread (scheduling)
         self._executor.submit(self._remember_thread).result()
 
     def _remember_thread(self) -> None:
         self._thread_id = threading.get_ident()
+        self.native_id = threading.get_native_id()
 
     @property
     def on_worker_thread(self) -> bool:

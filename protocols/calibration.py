@@ -71,7 +71,7 @@ def _home(ctx: StepContext, stage: Any, axes: tuple[str, str], timeout_s: float)
     stage.wait_idle(None, timeout_s)
 
 
-@step("srdf_scan", estimate=_srdf_estimate, lamp="beam", theta_step_deg=5.0,
+@step("srdf_scan", estimate=_srdf_estimate, samples=True, lamp="beam", theta_step_deg=5.0,
       phi_step_deg=5.0, theta_min_deg=0.0, theta_max_deg=180.0, monitor_theta_deg=60.0,
       monitor_phi_deg=60.0, monitor_every=20, n=10, settle_s=0.5, theta_axis="theta",
       phi_axis="phi", move_timeout_s=60.0, record_step_deg=1.0, name="srdf")
@@ -132,8 +132,10 @@ def srdf_scan(ctx: StepContext, lamp: str, theta_step_deg: float, phi_step_deg: 
         scan["phi_deg"].append(phi)
         burst(scan, "srdf_scan.photocurrent")
     at_monitor()
-    grid = _record_grid(ctx, float(record_step_deg))
-    rec = reduce_srdf_scan(scan, monitor, float(theta_step_deg), float(phi_step_deg), *grid)
+    with ctx.computing():  # the reduction is analysis: the normal scheduler
+        grid = _record_grid(ctx, float(record_step_deg))
+        rec = reduce_srdf_scan(scan, monitor, float(theta_step_deg), float(phi_step_deg),
+                               *grid)
     rec["provenance"] = {"source": "srdf_scan", "method": "beam lamp on the rotation stage "
                          "(§3.2), monitor-direction drift correction",
                          "lamp": lamp, "lab_duration_s": ctx.clock.now() - start,
@@ -335,9 +337,9 @@ def _spectrometer_certificate(ctx: StepContext) -> dict[str, Any]:
     return certs[0]
 
 
-@step("spectral_throughput", estimate=lambda p: 30.0 * float(p["repeats"]), lamp=REQUIRED_LAMP,
-      repeats=3, scans=50, target_fraction=0.7, initial_us=100_000, normalise_at_nm=555.0,
-      smooth_nm=20.0, name="sphere_t_rel")
+@step("spectral_throughput", estimate=lambda p: 30.0 * float(p["repeats"]), samples=True,
+      lamp=REQUIRED_LAMP, repeats=3, scans=50, target_fraction=0.7, initial_us=100_000,
+      normalise_at_nm=555.0, smooth_nm=20.0, name="sphere_t_rel")
 def spectral_throughput(ctx: StepContext, lamp: str, repeats: int, scans: int,
                         target_fraction: float, initial_us: int, normalise_at_nm: float,
                         smooth_nm: float, name: str) -> None:
@@ -381,13 +383,15 @@ def spectral_throughput(ctx: StepContext, lamp: str, repeats: int, scans: int,
         raise StepFailed("spectral_throughput: the spectra, the certificate's spectrum and the "
                          "spectrometer's responsivity share almost no wavelengths; check the "
                          "records' wavelength ranges")
-    t = np.array([sr.calibrate_with_standard(wl[good], rate[good], ref[good], resp[good],
-                                             float(normalise_at_nm)).t_rel
-                  for _, rate, ref, resp in curves])
-    t = _smooth(wl[good], t, float(smooth_nm), float(normalise_at_nm))
-    t_mean = t.mean(axis=0)
-    u = t.std(axis=0, ddof=1) / math.sqrt(t.shape[0]) if t.shape[0] > 1 else np.zeros_like(t_mean)
-    rec = reduce_t_rel(wl[good], t_mean, u, _t_rel_grid(ctx), float(normalise_at_nm))
+    with ctx.computing():  # the throughput's reduction is analysis: the normal scheduler
+        t = np.array([sr.calibrate_with_standard(wl[good], rate[good], ref[good], resp[good],
+                                                 float(normalise_at_nm)).t_rel
+                      for _, rate, ref, resp in curves])
+        t = _smooth(wl[good], t, float(smooth_nm), float(normalise_at_nm))
+        t_mean = t.mean(axis=0)
+        u = (t.std(axis=0, ddof=1) / math.sqrt(t.shape[0]) if t.shape[0] > 1
+             else np.zeros_like(t_mean))
+        rec = reduce_t_rel(wl[good], t_mean, u, _t_rel_grid(ctx), float(normalise_at_nm))
     rec["provenance"] = {"source": "spectral_throughput", "lamp": lamp,
                          "method": "R(λ) against the standard lamp's certified spectrum, over "
                                    "the spectroradiometer's certified responsivity",

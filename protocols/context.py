@@ -11,6 +11,7 @@ raises :class:`RunAborted` once it is aborted.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 from collections.abc import Callable
@@ -111,6 +112,10 @@ class StepContext:
     # a stored calibration record by id: (metadata as GET /calibrations lists it, payload
     # bytes); raises LookupError for an unknown id
     calibration_record: Callable[[int], tuple[dict[str, Any], bytes]] | None = None
+    # ``with ctx.computing():`` around a sampling step's analysis (a pipeline, a fit): the
+    # sequencer runs sampling steps under the real-time scheduler when the daemon may, and
+    # this block under the normal one again (decision 0019); outside the daemon it does nothing
+    computing: Callable[[], contextlib.AbstractContextManager[None]] = contextlib.nullcontext
 
     # --- journal ------------------------------------------------------------------------------
     def record(self, quantity: str, value: float | None, unit: str = "", *,

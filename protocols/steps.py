@@ -35,17 +35,22 @@ class StepType:
     estimate_s: Callable[[dict[str, Any]], float]
     doc: str
     lights: bool = False  # lights a lamp: a resume restarts from here (re-stabilisation)
+    # samples instruments on a schedule (bursts, snapshots, spectra): the sequencer runs it
+    # under the real-time scheduler when the daemon may (decision 0019); its analysis, if it
+    # has any beyond a mean, goes in ``with ctx.computing():``.  Steps that compute, wait or
+    # ramp leave it False and run under the normal scheduler
+    samples: bool = False
 
 
 STEPS: dict[str, StepType] = {}
 
 
 def step(step_name: str, /, *, estimate: Callable[[dict[str, Any]], float] = lambda p: 1.0,
-         lights: bool = False, **params: Any
+         lights: bool = False, samples: bool = False, **params: Any
          ) -> Callable[[Callable[..., None]], Callable[..., None]]:
     def register(fn: Callable[..., None]) -> Callable[..., None]:
         STEPS[step_name] = StepType(step_name, fn, params, estimate,
-                                    (fn.__doc__ or "").strip(), lights)
+                                    (fn.__doc__ or "").strip(), lights, samples)
         return fn
     return register
 
@@ -74,7 +79,7 @@ def _prepare_photometer(ctx: Any, phot: Any, name: str, nplc: Any) -> None:
         ctx.record("zero_correct", None, kind="note", instrument=name)
 
 
-@step("dark", estimate=lambda p: 60.0 + p["n"] * 0.1, n=20, nplc=5.0,
+@step("dark", estimate=lambda p: 60.0 + p["n"] * 0.1, samples=True, n=20, nplc=5.0,
       spectrum_times_us=[10_000, 1_000_000], spectrum_scans=10)
 def dark(ctx: StepContext, n: int, nplc: float, spectrum_times_us: list[int],
          spectrum_scans: int) -> None:
@@ -114,7 +119,7 @@ def dark(ctx: StepContext, n: int, nplc: float, spectrum_times_us: list[int],
     ctx.record("dark_corrected_zero", dark_a, "A", kind="computed")
 
 
-@step("dark_check", estimate=lambda p: 10.0, n=20, limit_a=1e-11)
+@step("dark_check", estimate=lambda p: 10.0, samples=True, n=20, limit_a=1e-11)
 def dark_check(ctx: StepContext, n: int, limit_a: float) -> None:
     """The closing dark of the sequence: flag a dark drift larger than ``limit_a``."""
     ctx.extinguish_all()
@@ -187,8 +192,8 @@ def warm_up(ctx: StepContext, seconds: float) -> None:
 STABILISATION_RULES = ("drift", "lm79")
 
 
-@step("stabilise", estimate=lambda p: float(p["window_s"]) * 2, lamp=REQUIRED, interval_s=30.0,
-      window_s=900.0, limit_rel=0.005, power_limit_rel=0.005, max_s=7200.0,
+@step("stabilise", estimate=lambda p: float(p["window_s"]) * 2, samples=True, lamp=REQUIRED,
+      interval_s=30.0, window_s=900.0, limit_rel=0.005, power_limit_rel=0.005, max_s=7200.0,
       on_timeout="fail", n=20, key=REQUIRED, rule="drift", drift_limit_rel_per_h=0.001)
 def stabilise(ctx: StepContext, lamp: str, interval_s: float, window_s: float,
               limit_rel: float, power_limit_rel: float, max_s: float, on_timeout: str, n: int,
@@ -277,7 +282,7 @@ def stabilise(ctx: StepContext, lamp: str, interval_s: float, window_s: float,
 # --- readings --------------------------------------------------------------------------------
 
 @step("readings", estimate=lambda p: float(p["bursts"]) * float(p["n"]) * 0.1 + 5.0,
-      key=REQUIRED, n=20, bursts=3, lamp=None)
+      samples=True, key=REQUIRED, n=20, bursts=3, lamp=None)
 def readings(ctx: StepContext, key: str, n: int, bursts: int, lamp: str | None) -> None:
     """Photometer bursts, the lit ``lamp``'s supply V and I, ambient — all journaled, kept
     under ``key``."""
@@ -307,8 +312,8 @@ def readings(ctx: StepContext, key: str, n: int, bursts: int, lamp: str | None) 
     target["lab_time_s"] = ctx.clock.now()
 
 
-@step("spectrum", estimate=lambda p: 30.0, key=REQUIRED, scans=20, target_fraction=0.7,
-      initial_us=100_000)
+@step("spectrum", estimate=lambda p: 30.0, samples=True, key=REQUIRED, scans=20,
+      target_fraction=0.7, initial_us=100_000)
 def spectrum(ctx: StepContext, key: str, scans: int, target_fraction: float,
              initial_us: int) -> None:
     """A spectrum with automatic integration time (peak at ``target_fraction`` of full
@@ -388,8 +393,8 @@ def _reference_burst(ctx: StepContext, phot: Any, instrument: str, n: int, quant
 
 
 @step("reference_illuminance", estimate=lambda p: 180.0 + 2 * float(p["bursts"])
-      * float(p["n"]) * 0.1, lamp=REQUIRED, instrument="reference_photometer", n=20,
-      bursts=3, nplc=5.0)
+      * float(p["n"]) * 0.1, samples=True, lamp=REQUIRED, instrument="reference_photometer",
+      n=20, bursts=3, nplc=5.0)
 def reference_illuminance(ctx: StepContext, lamp: str, instrument: str, n: int, bursts: int,
                           nplc: float) -> None:
     """Ev at the precision aperture (3.10) with the reference (standard) photometer: its

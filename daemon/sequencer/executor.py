@@ -13,6 +13,7 @@ SQLite) before the next instrument action.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import datetime as dt
 import gc
@@ -41,6 +42,7 @@ from spherelab.protocols.loader import ProtocolDefinition, StepCall, load_defini
 from spherelab.protocols.steps import STEPS
 
 from ..lamp_limits import merge_lamp_table
+from ..realtime import RealTime
 from ..storage import (
     IllegalTransition,
     IntegrityError,
@@ -140,7 +142,11 @@ class Sequencer:
     a crash are queued again at start-up.  ``lamp_busy`` (default the station file's
     ``[station] lamp_busy``, else "wait") says what a run does when a standard lamp of the
     shared inventory is checked out by another station's run: wait in ``queued`` until it
-    is free, or fail naming the holder ("refuse")."""
+    is free, or fail naming the holder ("refuse").  ``realtime_priority`` (``spherelab serve``
+    passes ``[station] realtime_priority``, default 10; here 0, off) runs the steps that
+    sample (``StepType.samples``) under SCHED_FIFO at that priority when the process may
+    (decision 0019, ``daemon/realtime.py``); every other step, and a sampling step's
+    ``ctx.computing()`` blocks, under the normal scheduler."""
 
     def __init__(
         self,
@@ -153,6 +159,7 @@ class Sequencer:
         reconcile_on_attach: bool = True,
         lamp_busy: str | None = None,
         lamp_wait_s: float = 0.5,
+        realtime_priority: int = 0,
     ) -> None:
         if resume_policy is None:
             resume_policy = str(
@@ -173,6 +180,10 @@ class Sequencer:
             raise DefinitionError(f"lamp_busy={lamp_busy!r}; use 'wait' or 'refuse'")
         self.lamp_busy = lamp_busy
         self.lamp_wait_s = lamp_wait_s
+        try:
+            self.realtime = RealTime(realtime_priority)
+        except ValueError as exc:
+            raise DefinitionError(str(exc)) from None
         self.poll_s = poll_s
         self.reconcile_on_attach = reconcile_on_attach
         self.store: Store | None = None
@@ -207,6 +218,7 @@ class Sequencer:
         if self.reconcile_on_attach:
             self.reconcile()
         prefer_timely_threads()
+        self.realtime.start()  # may it sample real-time? one warning if it may not
         self._thread = threading.Thread(target=self._loop, name="sequencer", daemon=True)
         self._thread.start()
         for run in store.list_runs(state="queued", limit=1000)[::-1]:
@@ -585,17 +597,22 @@ class Sequencer:
         return self.store.get_run(run_id)["state"]
 
     def _hold(self, run_id: str, until: Callable[[str], bool]) -> str:
-        """Wait (wall time, polling the stored state) until ``until(state)``; aborted raises."""
-        while True:
-            if self._stop.is_set():
-                raise ShuttingDown()
-            state = self._state_of(run_id)
-            if state == "aborted":
-                raise RunAborted()
-            if until(state):
-                return state
-            with self._wake:
-                self._wake.wait(self.poll_s)
+        """Wait (wall time, polling the stored state) until ``until(state)``; aborted raises.
+        Once it has to wait (paused, awaiting the operator) it does so under the normal
+        scheduler, even inside a real-time sampling step."""
+        with contextlib.ExitStack() as waiting:
+            while True:
+                if self._stop.is_set():
+                    raise ShuttingDown()
+                state = self._state_of(run_id)
+                if state == "aborted":
+                    raise RunAborted()
+                if until(state):
+                    return state
+                if not waiting:
+                    waiting.enter_context(self.realtime.normal())
+                with self._wake:
+                    self._wake.wait(self.poll_s)
 
     def _restore(self, run_id: str, calls: list[StepCall]) -> tuple[dict[str, Any], int]:
         """The last checkpoint's state and the index to continue from; a lamp lit at the
@@ -699,7 +716,11 @@ class Sequencer:
                     detail=call.params,
                     progress=run_progress.progress(calls, estimates, call.index),
                 )
-                STEPS[call.step].fn(ctx, **self._params(call))
+                # a step that samples does so real-time when the daemon may (decision 0019);
+                # the rest of this loop (bookkeeping, checkpoints, results) stays normal
+                with (self.realtime.section() if STEPS[call.step].samples
+                      else contextlib.nullcontext()):
+                    STEPS[call.step].fn(ctx, **self._params(call))
                 store.step_finished(
                     run_id, call.index, call.id, lab_time_s=self.station.clock.now()
                 )
@@ -904,14 +925,28 @@ class Sequencer:
         lamp_table = merge_lamp_table(self.station.lamps, store.list_lamps(),
                                       self.station.calibrations)
         step_ref: dict[str, StepContext] = {}
+        rt = self.realtime
 
         def journal(quantity: str, value: float | None, **kw: Any) -> int:
             ctx = step_ref["ctx"]
-            return store.append_reading(
-                run_id, quantity=quantity, value=value, step=ctx.step_name or None, **kw
-            )
+
+            def append() -> int:
+                return store.append_reading(
+                    run_id, quantity=quantity, value=value, step=ctx.step_name or None, **kw
+                )
+
+            if rt.in_section() and store.write_lock_held():
+                # another writer has the database: wait for it as a normal thread, so a
+                # real-time thread never queues behind a long write (decision 0019)
+                with rt.normal():
+                    return append()
+            return append()
 
         def operator(prompt: str, mount: str | None) -> None:
+            with rt.normal():  # a person's answer is no sample slot
+                ask(prompt, mount)
+
+        def ask(prompt: str, mount: str | None) -> None:
             while True:
                 self._pause_point(run_id)
                 try:
@@ -954,7 +989,21 @@ class Sequencer:
                 except NotFound:
                     pass  # not in the inventory: the journal still has the lamp_ramp notes
 
-            self._durably(f"{hours:.6f} burn hours of lamp {lamp!r}", write)
+            with rt.normal():
+                self._durably(f"{hours:.6f} burn hours of lamp {lamp!r}", write)
+
+        # files (hashed, written, read back) and stored records are no samples either
+        def put_file(data: bytes, name: str, media_type: str) -> str:
+            with rt.normal():
+                return store.attach_file(run_id, data, name=name, media_type=media_type)
+
+        def get_file(sha256: str) -> bytes:
+            with rt.normal():
+                return store.files.get(sha256)
+
+        def calibration_record(cid: int) -> tuple[dict[str, Any], bytes]:
+            with rt.normal():
+                return store.get_calibration(cid), store.calibration_payload(cid)
 
         rules = WatchRules.from_mapping(
             self.station.watchers, {k: params[k] for k in ("ambient_policy",) if k in params}
@@ -973,11 +1022,10 @@ class Sequencer:
             mounter=self.mounter,
             rules=rules,
             burn_hours=burn_hours,
-            put_file=lambda data, name, media_type: store.attach_file(
-                run_id, data, name=name, media_type=media_type),
-            get_file=store.files.get,
-            calibration_record=lambda cid: (store.get_calibration(cid),
-                                            store.calibration_payload(cid)),
+            put_file=put_file,
+            get_file=get_file,
+            calibration_record=calibration_record,
+            computing=rt.normal,
         )
         step_ref["ctx"] = ctx
         return ctx

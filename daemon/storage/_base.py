@@ -115,6 +115,12 @@ class StoreBase:
         if last_event:
             self._notify(last_event[-1])
 
+    def write_lock_held(self) -> bool:
+        """Whether a writer of this store holds its write lock now, so a reading appended
+        this moment would wait for it (the sequencer's real-time sampling then waits as a
+        normal thread, decision 0019)."""
+        return self._write_lock.locked()
+
     def _notify(self, last_event_id: int) -> None:
         for listener in list(self._listeners):
             with contextlib.suppress(Exception):

@@ -1,0 +1,236 @@
+"""Real-time sampling (daemon/realtime.py, decision 0019): sections really switch the thread's
+kernel policy, the normal scheduler comes back for analysis, instrument workers are lent the
+priority, a process that may not use SCHED_FIFO warns once and runs, and a runaway that uses up
+RLIMIT_RTTIME is put back on the normal scheduler instead of killing the daemon.
+
+The checks read the policy from the kernel (``sched_getscheduler`` on the thread's native id,
+and ``/proc/self/task/TID/sched``), never from the object's own bookkeeping.  They need a
+process allowed to use SCHED_FIFO (root here); the refused case runs a child as an
+unprivileged user.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+import threading
+from pathlib import Path
+
+import pytest
+
+from spherelab.daemon.realtime import RealTime, lent, policy_of
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _may_fifo() -> bool:
+    ok: list[bool] = []
+
+    def probe() -> None:
+        try:
+            os.sched_setscheduler(threading.get_native_id(), os.SCHED_FIFO | os.SCHED_RESET_ON_FORK,
+                                  os.sched_param(1))
+            ok.append(True)
+        except OSError:
+            ok.append(False)
+
+    t = threading.Thread(target=probe)
+    t.start()
+    t.join()
+    return ok[0]
+
+
+needs_rt = pytest.mark.requires(None if _may_fifo() else
+                                "this process may not use SCHED_FIFO (root or LimitRTPRIO=)")
+needs_root = pytest.mark.requires(None if os.geteuid() == 0 else
+                                  "needs root to run a child as an unprivileged user")
+
+
+def _proc_policy(tid: int) -> int:
+    """The policy as /proc shows it (a second witness beside sched_getscheduler)."""
+    for line in Path(f"/proc/self/task/{tid}/sched").read_text().splitlines():
+        if line.startswith("policy"):
+            return int(line.split(":")[1])
+    raise AssertionError("no policy line in /proc/self/task/TID/sched")
+
+
+def _in_thread(fn):  # type: ignore[no-untyped-def]
+    """Run fn on a fresh thread (the test's own thread keeps its policy) and return its result."""
+    out: list[object] = []
+    err: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            out.append(fn())
+        except BaseException as exc:  # handed to the test
+            err.append(exc)
+
+    t = threading.Thread(target=run)
+    t.start()
+    t.join()
+    if err:
+        raise err[0]
+    return out[0]
+
+
+@needs_rt
+def test_a_section_is_sched_fifo_and_normal_is_sched_other() -> None:
+    rt = RealTime(7)
+    assert rt.start()
+
+    def body() -> dict[str, tuple[int, int, int]]:
+        me = threading.get_native_id()
+        seen = {"before": (policy_of(me), _proc_policy(me), os.sched_getparam(me).sched_priority)}
+        with rt.section():
+            seen["section"] = (policy_of(me), _proc_policy(me),
+                               os.sched_getparam(me).sched_priority)
+            with rt.normal():
+                seen["computing"] = (policy_of(me), _proc_policy(me),
+                                     os.sched_getparam(me).sched_priority)
+            seen["section again"] = (policy_of(me), _proc_policy(me),
+                                     os.sched_getparam(me).sched_priority)
+        seen["after"] = (policy_of(me), _proc_policy(me), os.sched_getparam(me).sched_priority)
+        return seen
+
+    seen = _in_thread(body)
+    fifo, other = (os.SCHED_FIFO, os.SCHED_FIFO, 7), (os.SCHED_OTHER, os.SCHED_OTHER, 0)
+    assert seen == {"before": other, "section": fifo, "computing": other,
+                    "section again": fifo, "after": other}
+
+
+@needs_rt
+def test_a_thread_started_from_a_section_starts_normal() -> None:
+    rt = RealTime(5)
+    assert rt.start()
+
+    def body() -> int:
+        with rt.section():
+            child: list[int] = []
+            t = threading.Thread(target=lambda: child.append(
+                policy_of(threading.get_native_id())))
+            t.start()
+            t.join()
+            return child[0]
+
+    assert _in_thread(body) == os.SCHED_OTHER  # SCHED_RESET_ON_FORK
+
+
+@needs_rt
+def test_an_instrument_worker_is_lent_the_priority_for_the_call_only() -> None:
+    from spherelab.drivers.worker import InstrumentWorker
+
+    rt = RealTime(6)
+    assert rt.start()
+    worker = InstrumentWorker("probe")
+    try:
+        assert worker.native_id is not None
+
+        def on_worker() -> int:
+            return policy_of(threading.get_native_id())
+
+        def body() -> list[int]:
+            got = []
+            with lent(worker.native_id):  # not in a section: nothing lent
+                got.append(worker.run(on_worker))
+            with rt.section():
+                with lent(worker.native_id):
+                    got.append(worker.run(on_worker))
+                got.append(worker.run(on_worker))  # the call is over: back to normal
+                with rt.normal(), lent(worker.native_id):
+                    got.append(worker.run(on_worker))  # computing: nothing lent
+            return got
+
+        assert _in_thread(body) == [os.SCHED_OTHER, os.SCHED_FIFO, os.SCHED_OTHER,
+                                    os.SCHED_OTHER]
+    finally:
+        worker.shutdown()
+
+
+def test_priority_zero_is_off_and_changes_nothing() -> None:
+    rt = RealTime(0)
+    assert not rt.start() and rt.problem is None
+
+    def body() -> int:
+        with rt.section():
+            return policy_of(threading.get_native_id())
+
+    assert _in_thread(body) == os.SCHED_OTHER
+
+
+def test_a_priority_out_of_range_is_refused() -> None:
+    with pytest.raises(ValueError, match="1…99"):
+        RealTime(100)
+
+
+# a child that imports the daemon, then becomes an unprivileged user (no CAP_SYS_NICE,
+# RLIMIT_RTPRIO 0 as a login would have), and runs the sequencer's mechanism
+_UNPRIVILEGED = textwrap.dedent("""
+    import logging, os, resource, sys, threading
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    from spherelab.daemon.realtime import RealTime, policy_of
+    resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))
+    os.setgroups([])
+    os.setresgid(65534, 65534, 65534)
+    os.setresuid(65534, 65534, 65534)
+    rt = RealTime(10)
+    started = rt.start()
+    with rt.section():  # the sampling goes on, normally
+        policy = policy_of(threading.get_native_id())
+    print("RESULT", started, policy, flush=True)
+""")
+
+
+@needs_root
+def test_without_permission_it_warns_once_at_start_up_and_samples_normally() -> None:
+    r = subprocess.run([sys.executable, "-c", _UNPRIVILEGED], capture_output=True, text=True,
+                       timeout=120, cwd="/")
+    assert r.returncode == 0, r.stderr
+    assert f"RESULT False {os.SCHED_OTHER}" in r.stdout
+    warnings = [ln for ln in r.stderr.splitlines() if ln.startswith("WARNING")]
+    assert len(warnings) == 1, r.stderr
+    assert "real-time sampling is off" in warnings[0]
+    assert "RLIMIT_RTPRIO is 0" in warnings[0] and "LimitRTPRIO=10" in warnings[0]
+    assert "realtime_priority = 0" in warnings[0]  # how to switch it off
+
+
+# a child whose real-time section spins in C (hashing releases the interpreter, so nothing
+# blocks): RLIMIT_RTTIME's SIGXCPU must put it back on the normal scheduler, not end the process
+_RUNAWAY = textwrap.dedent("""
+    import hashlib, logging, os, resource, sys, threading
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    from spherelab.daemon.realtime import RealTime, policy_of
+    resource.setrlimit(resource.RLIMIT_RTTIME, (resource.RLIM_INFINITY, resource.RLIM_INFINITY))
+    rt = RealTime(3)
+    assert rt.start()
+    soft = resource.getrlimit(resource.RLIMIT_RTTIME)[0]
+    resource.setrlimit(resource.RLIMIT_RTTIME, (20_000, resource.RLIM_INFINITY))  # 20 ms
+    data = b"x" * (8 << 20)
+    seen = []
+
+    def spin():
+        me = threading.get_native_id()
+        with rt.section():
+            seen.append(policy_of(me))
+            for _ in range(2000):  # far more than 20 ms of CPU; stops once demoted
+                hashlib.sha256(data).digest()
+                if rt.tripped:
+                    break
+            seen.append(policy_of(me))
+
+    t = threading.Thread(target=spin)
+    t.start()
+    t.join()
+    print("RESULT", soft, rt.tripped, seen, flush=True)
+""")
+
+
+@needs_rt
+def test_a_runaway_section_is_put_back_on_the_normal_scheduler() -> None:
+    r = subprocess.run([sys.executable, "-c", _RUNAWAY], capture_output=True, text=True,
+                       timeout=300, cwd="/")
+    assert r.returncode == 0, r.stderr  # SIGXCPU's default action would have ended it
+    # start() bounded an unbounded RLIMIT_RTTIME itself (the unit's LimitRTTIME= otherwise)
+    assert f"RESULT 200000 True [{os.SCHED_FIFO}, {os.SCHED_OTHER}]" in r.stdout, r.stdout
+    assert "used RLIMIT_RTTIME" in r.stderr

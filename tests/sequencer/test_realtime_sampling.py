@@ -1,0 +1,147 @@
+"""The sequencer samples real-time and computes normally (decision 0019), on the virtual lab
+through the real drivers and transports: during a ``readings`` step the run thread journals
+under SCHED_FIFO and the photometer's worker takes the burst under it too; during a compute
+step, and around the sequencer's own bookkeeping, the run thread is SCHED_OTHER.  The policy is
+read from the kernel (``sched_getscheduler`` on the thread's native id) at the moment each
+call is made.  Needs a process allowed to use SCHED_FIFO (root here)."""
+
+from __future__ import annotations
+
+import os
+import threading
+
+import pytest
+from labkit import Lab
+
+from spherelab.daemon.realtime import policy_of
+from spherelab.daemon.sequencer.executor import wait_for
+from spherelab.protocols import compute
+from spherelab.protocols.loader import parse_definition
+
+PROBE = parse_definition("""
+[protocol]
+name = "rt_probe"
+description = "dark, two readings, a compute step"
+
+[[steps]]
+step = "dark"
+n = 3
+spectrum_scans = 1
+
+[[steps]]
+step = "readings"
+key = "first"
+n = 3
+bursts = 2
+
+[[steps]]
+step = "readings"
+key = "last"
+n = 3
+bursts = 1
+
+[[steps]]
+step = "calibration_check"
+first = "first"
+last = "last"
+limit_rel = 1.0
+""", "rt_probe")
+
+
+def _may_fifo() -> bool:
+    got: list[bool] = []
+
+    def probe() -> None:
+        try:
+            os.sched_setscheduler(threading.get_native_id(),
+                                  os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(1))
+            got.append(True)
+        except OSError:
+            got.append(False)
+
+    t = threading.Thread(target=probe)
+    t.start()
+    t.join()
+    return got[0]
+
+
+pytestmark = pytest.mark.requires(None if _may_fifo() else
+                                  "this process may not use SCHED_FIFO (root or LimitRTPRIO=)")
+
+
+def _observe(lab: Lab, monkeypatch: pytest.MonkeyPatch) -> dict[str, list]:
+    """Wrap the journal append, the photometer driver's burst and the compute step's analysis
+    with a look at the calling thread's kernel policy; nothing they return is changed."""
+    seen: dict[str, list] = {"append": [], "burst": [], "compute": []}
+    store = lab.store
+    append = store.append_reading
+
+    def observed_append(run_id, **kw):  # type: ignore[no-untyped-def]
+        me = threading.get_native_id()
+        if threading.current_thread().name == "sequencer":
+            seen["append"].append((kw.get("step"), kw.get("quantity"), policy_of(me)))
+        return append(run_id, **kw)
+
+    monkeypatch.setattr(store, "append_reading", observed_append)
+    driver = lab.rig.station.instruments["photometer"].driver
+    burst = driver.read_burst
+
+    def observed_burst(*a, **kw):  # type: ignore[no-untyped-def]
+        seen["burst"].append((threading.current_thread().name,
+                              policy_of(threading.get_native_id())))
+        return burst(*a, **kw)
+
+    monkeypatch.setattr(driver, "read_burst", observed_burst)
+    corrected = compute.dark_corrected
+
+    def observed_corrected(*a, **kw):  # type: ignore[no-untyped-def]
+        if threading.current_thread().name == "sequencer":
+            seen["compute"].append(policy_of(threading.get_native_id()))
+        return corrected(*a, **kw)
+
+    monkeypatch.setattr(compute, "dark_corrected", observed_corrected)
+    return seen
+
+
+def test_readings_are_taken_and_journaled_real_time_and_compute_is_normal(
+        tmp_path, monkeypatch) -> None:
+    lab = Lab(tmp_path, definitions={"rt_probe": PROBE}, realtime_priority=9)
+    try:
+        assert lab.sequencer.realtime.available, lab.sequencer.realtime.problem
+        seen = _observe(lab, monkeypatch)
+        run_id = lab.submit("rt_probe")
+        run = wait_for(lab.store, run_id, ("completed", "failed"), timeout_s=300)
+        assert run["state"] == "completed", run
+        fifo, other = os.SCHED_FIFO, os.SCHED_OTHER
+        readings = [p for _, q, p in seen["append"]
+                    if q.startswith(("photocurrent.", "dark_photocurrent", "dark_spectrum"))]
+        assert len(readings) >= 4 and set(readings) == {fifo}, seen["append"]
+        # the photometer's worker took each burst at the sampling's priority
+        assert len(seen["burst"]) >= 4
+        assert all(name.startswith("instrument-") and p == fifo
+                   for name, p in seen["burst"]), seen["burst"]
+        # the compute step's analysis and its journal row: the normal scheduler
+        assert seen["compute"] and set(seen["compute"]) == {other}, seen["compute"]
+        computed = [p for step, q, p in seen["append"] if q == "calibration_check"]
+        assert computed == [other]
+        # the sequencer's bookkeeping between steps (checkpoints) is normal too
+        checkpoints = [p for _, q, p in seen["append"] if q == "checkpoint"]
+        assert len(checkpoints) == 4 and set(checkpoints) == {other}
+        # and after the run the thread is back to normal
+        assert policy_of(lab.sequencer._thread.native_id) == other
+    finally:
+        lab.close()
+
+
+def test_realtime_priority_zero_samples_under_the_normal_scheduler(tmp_path,
+                                                                   monkeypatch) -> None:
+    lab = Lab(tmp_path, definitions={"rt_probe": PROBE}, realtime_priority=0)
+    try:
+        seen = _observe(lab, monkeypatch)
+        run = wait_for(lab.store, lab.submit("rt_probe"), ("completed", "failed"),
+                       timeout_s=300)
+        assert run["state"] == "completed", run
+        assert seen["append"] and {p for *_, p in seen["append"]} == {os.SCHED_OTHER}
+        assert seen["burst"] and {p for _, p in seen["burst"]} == {os.SCHED_OTHER}
+    finally:
+        lab.close()
