@@ -143,6 +143,8 @@ def test_daemon_unit_gives_the_lamp_ramp_time_and_is_hardened() -> None:
     filters = s["SystemCallFilter"]
     assert filters[0] == "@system-service"
     assert "~@privileged @resources" in filters
+    # of @resources only what the real-time sampling needs is allowed again (decision 0019)
+    assert filters[filters.index("~@privileged @resources") + 1:] == ["sched_setscheduler"]
     for k, v in {"PrivateMounts": "yes", "ProcSubset": "pid", "IPAddressDeny": "any",
                  "IPAddressAllow": "localhost"}.items():
         assert one[k] == v, k
@@ -262,3 +264,56 @@ def test_check_config_writes_a_stop_timeout_dropin_systemd_accepts(tmp_path: Pat
     v = subprocess.run(["systemd-analyze", "verify", str(unit)], capture_output=True,
                        text=True, timeout=60, cwd=tmp_path)
     assert "TimeoutStopSe" in v.stdout + v.stderr
+
+
+def test_daemon_unit_allows_bounded_real_time_sampling() -> None:
+    """Decision 0019: the sequencer's sampling runs SCHED_FIFO at [station] realtime_priority
+    (default 10) as the unprivileged spherelab user, so the unit grants that priority and
+    bounds a runaway; RestrictRealtime=yes would refuse it."""
+    from spherelab.daemon.config import DEFAULT_REALTIME_PRIORITY
+
+    s = _service("spherelab.service")
+    one = {k: v[-1] for k, v in s.items()}
+    assert "RestrictRealtime" not in s
+    assert int(one["LimitRTPRIO"]) >= DEFAULT_REALTIME_PRIORITY
+    soft, _, hard = one["LimitRTTIME"].partition(":")
+    assert 0 < _seconds(soft) < _seconds(hard) <= 5.0  # SIGXCPU first, SIGKILL later
+    assert one["CapabilityBoundingSet"] == ""  # the rlimit, not CAP_SYS_NICE
+
+
+# What `systemd-analyze security --offline` finds open in the daemon's unit, each with its
+# reason; anything else opening up fails the test below.  RestrictRealtime= and the
+# @resources filter (sched_setscheduler) are open for the real-time sampling (decision 0019):
+# exposure 1.4 before it, 1.6 with it.
+EXPOSED = {
+    "SystemCallFilter=~@resources",  # sched_setscheduler: the sampling thread's policy
+    "RestrictRealtime=",  # SCHED_FIFO within LimitRTPRIO=
+    "RootDirectory=/RootImage=",
+    "SupplementaryGroups=",  # dialout, video, plugdev: the instruments
+    "PrivateDevices=",  # it would hide the instruments
+    "MemoryDenyWriteExecute=",  # ctypes/cffi callbacks
+    "RestrictAddressFamilies=~AF_NETLINK",  # libusb/hidapi hotplug
+    "RestrictAddressFamilies=~AF_UNIX",
+    "RestrictAddressFamilies=~AF_(INET|INET6)",  # the API, Modbus TCP, GigE cameras
+    "PrivateNetwork=",
+    "PrivateUsers=",  # it unmaps the device groups
+    "DeviceAllow=",
+    "IPAddressDeny=",  # localhost allowed
+    "UMask=",  # 0027: the spherelab group reads the state
+}
+EXPOSURE = 1.6
+
+
+@needs_systemd
+def test_daemon_unit_exposure_is_what_it_was_but_for_real_time(tmp_path: Path) -> None:
+    unit = _units_in(tmp_path)[0]
+    r = subprocess.run(
+        ["systemd-analyze", "security", "--offline=yes", "--no-pager", str(unit)],
+        capture_output=True, text=True, timeout=120, cwd=tmp_path,
+    )
+    out = r.stdout + r.stderr
+    m = re.search(r"Overall exposure level for \S+: (\d+\.\d+)", out)
+    assert m, out
+    exposed = {line.split()[1] for line in out.splitlines() if line.startswith("✗")}
+    assert exposed == EXPOSED, (sorted(exposed - EXPOSED), sorted(EXPOSED - exposed))
+    assert float(m.group(1)) <= EXPOSURE, out
