@@ -3,7 +3,7 @@ uvicorn, with a background writer journaling readings (a stand-in for a running 
 versus idle; and the writer's cadence lateness with and without that API load.
 
     python bench/bench_api.py [--seconds 10] [--rate 200] [--writer-hz 100] [--window 1]
-                              [--settle 0.2] [--in-process]
+                              [--settle 0.2] [--in-process] [--realtime-priority 10]
 
 The process layout is the daemon's (decision 0017): this process is the daemon (the writer
 thread journaling as the sequencer does, the full application on uvicorn on an internal Unix
@@ -27,6 +27,12 @@ window cannot move.  The interpreter's switch interval is the daemon's (the sequ
 when it starts; ``--switch-interval`` to compare).  A server that cannot keep up with ``--rate``
 skips the slots it is late for, and its achieved rate is
 printed.  Not a test: the numbers depend on the machine; the ratios are what to watch.
+
+The writer samples as the sequencer's sampling steps do (decision 0019): under the daemon's
+own real-time mechanism (``daemon.realtime.RealTime``, started as the sequencer starts it,
+each window one section, each append through ``RealTime.writing``), at ``--realtime-priority``
+(default the station file's default, 10; 0 = the normal scheduler).  If the process may not
+use SCHED_FIFO it says so, as the daemon does, and samples normally; the printout says which.
 """
 
 from __future__ import annotations
@@ -47,7 +53,9 @@ import uvicorn
 
 from spherelab.daemon import tokens
 from spherelab.daemon.api import ApiSettings, create_app
+from spherelab.daemon.config import DEFAULT_REALTIME_PRIORITY
 from spherelab.daemon.front import UPSTREAM_KEEPALIVE_S, Front, bind_public
+from spherelab.daemon.realtime import RealTime
 from spherelab.daemon.sequencer.executor import SWITCH_INTERVAL_S
 from spherelab.daemon.storage import open_store
 
@@ -101,7 +109,7 @@ class Writer(threading.Thread):
         super().__init__(daemon=True)
         self.store, self.run_id, self.period = store, run_id, 1 / hz
         self.t0, self.window, self.cycles, self.settle = t0, window, cycles, settle
-        self.fifo_priority = 0
+        self.realtime = RealTime(0)  # the sequencer's mechanism (off unless given one)
         # condition name -> samples
         self.lateness_s: dict[str, list[float]] = {name: [] for name, _, on in CYCLE if on}
         self.append_s: dict[str, list[float]] = {name: [] for name, _, on in CYCLE if on}
@@ -109,41 +117,45 @@ class Writer(threading.Thread):
         self.window_lateness_s: dict[tuple[int, str], list[float]] = {}
 
     def run(self) -> None:
-        if self.fifo_priority:  # real-time: the writer takes a core from any normal thread
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.fifo_priority))
         i = 0
         for k in range(self.cycles):
             for j, (name, _, on) in enumerate(CYCLE):
                 if not on:
                     continue
                 begin = self.t0 + (k * len(CYCLE) + j) * self.window
-                end = begin + self.window
-                target = begin
-                while target < end:
-                    now = time.perf_counter()
-                    if target > now:
-                        time.sleep(target - now)
-                    start = time.perf_counter()
-                    self.store.append_reading(
-                        self.run_id,
-                        quantity="photocurrent_a",
-                        value=1e-9 + i,
-                        unit="A",
-                        instrument="photometer",
-                        lab_time_s=i * 0.1,
-                    )
-                    done = time.perf_counter()
-                    # how long the sequence is held by its durable write, and how late the
-                    # sample was taken against its slot: the sequencer's reading-cadence jitter
-                    if target >= begin + self.settle:  # the lead-in only writes
-                        self.append_s[name].append(done - start)
-                        self.lateness_s[name].append(start - target)
-                        self.window_lateness_s.setdefault((k, name), []).append(start - target)
-                    i += 1
-                    # a late sample does not make the next ones late too: next slot after now
-                    target += self.period
-                    if target < done:
-                        target += self.period * ((done - target) // self.period + 1)
+                # one window is one sampling step: real-time, as the sequencer runs it
+                with self.realtime.section():
+                    i = self._window(name, k, begin, begin + self.window, i)
+
+    def _window(self, name: str, k: int, begin: float, end: float, i: int) -> int:
+        target = begin
+        while target < end:
+            now = time.perf_counter()
+            if target > now:
+                time.sleep(target - now)
+            start = time.perf_counter()
+            with self.realtime.writing(self.store):  # as the sequencer's journal hook
+                self.store.append_reading(
+                    self.run_id,
+                    quantity="photocurrent_a",
+                    value=1e-9 + i,
+                    unit="A",
+                    instrument="photometer",
+                    lab_time_s=i * 0.1,
+                )
+            done = time.perf_counter()
+            # how long the sequence is held by its durable write, and how late the sample
+            # was taken against its slot: the sequencer's reading-cadence jitter
+            if target >= begin + self.settle:  # the lead-in only writes
+                self.append_s[name].append(done - start)
+                self.lateness_s[name].append(start - target)
+                self.window_lateness_s.setdefault((k, name), []).append(start - target)
+            i += 1
+            # a late sample does not make the next ones late too: next slot after now
+            target += self.period
+            if target < done:
+                target += self.period * ((done - target) // self.period + 1)
+        return i
 
 
 class CpuMeter(threading.Thread):
@@ -196,9 +208,12 @@ def main() -> int:
     ap.add_argument("--switch-interval", type=float, default=SWITCH_INTERVAL_S,
                     help="sys.setswitchinterval for this process (the GIL hand-over), s; "
                     "default: what the daemon's sequencer sets, 0.005 is CPython's")
-    ap.add_argument("--writer-fifo", type=int, default=0, metavar="PRIORITY",
-                    help="run the writer thread SCHED_FIFO at this priority (needs root or "
-                         "RLIMIT_RTPRIO); 0 = the normal scheduler, as the daemon samples today")
+    ap.add_argument("--realtime-priority", type=int, default=DEFAULT_REALTIME_PRIORITY,
+                    metavar="N",
+                    help="the writer samples under the daemon's real-time mechanism at this "
+                    "SCHED_FIFO priority, as the sequencer's sampling steps (needs root or "
+                    "RLIMIT_RTPRIO); 0 = the normal scheduler (default "
+                    f"{DEFAULT_REALTIME_PRIORITY}, the station file's)")
     ap.add_argument("--client-nice", type=int, default=0,
                     help="niceness of the HTTP client process (a lab's clients are on other "
                          "machines; on this one the client competes with the daemon for a core)")
@@ -259,7 +274,9 @@ def main() -> int:
         preexec_fn=(lambda: os.nice(args.client_nice)) if args.client_nice else None,
     )
     w = Writer(store, run_id, args.writer_hz, t0, args.window, cycles, args.settle)
-    w.fifo_priority = args.writer_fifo
+    load_start = os.getloadavg()
+    w.realtime = RealTime(args.realtime_priority)
+    w.realtime.start()  # as the sequencer starts it: one warning if it may not
     meter = CpuMeter(t0, args.window, cycles, args.settle)
     front_cpu0 = process_cpu_s(front.pid) if front is not None and front.pid else None
     w.start()
@@ -284,6 +301,16 @@ def main() -> int:
     lb, lc = lat["B"], lat["C"]
     print("layout: " + ("API in the writer's process (--in-process)" if args.in_process
                         else "API front in its own process (the daemon's)"))
+    rt = w.realtime
+    print("writer: " + (f"SCHED_FIFO {rt.priority} in sections (daemon.realtime)"
+                        if rt.available and not rt.tripped else
+                        "the normal scheduler" + (f" ({rt.problem})" if rt.problem else "")))
+    try:
+        print("machine load average (1, 5, 15 min): at the start "
+              f"{' '.join(f'{x:.2f}' for x in load_start)}, at the end "
+              f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}, on {os.cpu_count()} cores")
+    except OSError:
+        pass
     print(
         f"GET /api/v1/runs/{{id}} at {args.rate:g} req/s from a second process; conditions "
         f"alternate in {args.window:g} s windows, {cycles * args.window:g} s each; switch "

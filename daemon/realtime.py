@@ -32,6 +32,7 @@ import resource
 import signal
 import threading
 from collections.abc import Iterator
+from typing import Any
 
 log = logging.getLogger(__name__)
 
@@ -242,6 +243,17 @@ class RealTime:
                 self._running.pop(st.native_id, None)
             else:
                 self._running[st.native_id] -= 1
+
+    @contextlib.contextmanager
+    def writing(self, store: Any) -> Iterator[None]:
+        """Around a journal append: if another writer holds the store's write lock now, the
+        append (which waits for it) runs under the normal scheduler, so a real-time thread
+        never queues behind a long write; else as it is (real-time in a section)."""
+        if self.in_section() and store.write_lock_held():
+            with self.normal():
+                yield
+        else:
+            yield
 
     # ------------------------------------------------------------------ lending
     @contextlib.contextmanager

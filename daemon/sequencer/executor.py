@@ -935,12 +935,9 @@ class Sequencer:
                     run_id, quantity=quantity, value=value, step=ctx.step_name or None, **kw
                 )
 
-            if rt.in_section() and store.write_lock_held():
-                # another writer has the database: wait for it as a normal thread, so a
-                # real-time thread never queues behind a long write (decision 0019)
-                with rt.normal():
-                    return append()
-            return append()
+            # another writer has the database: wait for it as a normal thread (decision 0019)
+            with rt.writing(store):
+                return append()
 
         def operator(prompt: str, mount: str | None) -> None:
             with rt.normal():  # a person's answer is no sample slot
