@@ -234,3 +234,77 @@ def test_a_runaway_section_is_put_back_on_the_normal_scheduler() -> None:
     # start() bounded an unbounded RLIMIT_RTTIME itself (the unit's LimitRTTIME= otherwise)
     assert f"RESULT 200000 True [{os.SCHED_FIFO}, {os.SCHED_OTHER}]" in r.stdout, r.stdout
     assert "used RLIMIT_RTTIME" in r.stderr
+
+
+@needs_rt
+def test_a_journal_append_behind_another_writer_waits_under_the_normal_scheduler(
+        tmp_path: Path) -> None:
+    from spherelab.daemon.storage import open_store
+
+    store = open_store(None, tmp_path)
+    rt = RealTime(4)
+    assert rt.start()
+    held = threading.Event()
+    release = threading.Event()
+
+    def other_writer() -> None:  # a write in progress holds the store's write lock
+        with store._write_lock:
+            held.set()
+            release.wait(60)
+
+    def body() -> list[int]:
+        me = threading.get_native_id()
+        got = []
+        with rt.section():
+            with rt.writing(store):  # nobody writes: the append stays real-time
+                got.append(policy_of(me))
+            t = threading.Thread(target=other_writer)
+            t.start()
+            held.wait(60)
+            try:
+                assert store.write_lock_held()
+                with rt.writing(store):  # it would queue behind that write
+                    got.append(policy_of(me))
+            finally:
+                release.set()
+                t.join()
+            got.append(policy_of(me))  # still in the sampling section
+        return got
+
+    try:
+        assert _in_thread(body) == [os.SCHED_FIFO, os.SCHED_OTHER, os.SCHED_FIFO]
+    finally:
+        store.engine.dispose()
+
+
+def test_the_station_file_sets_the_priority_and_checks_it(tmp_path: Path,
+                                                          station_file: Path) -> None:
+    from spherelab.daemon.config import DEFAULT_REALTIME_PRIORITY, check_station, load_station
+
+    assert load_station(station_file).realtime_priority == DEFAULT_REALTIME_PRIORITY == 10
+    text = station_file.read_text()
+    for value, expected in (("0", 0), ("25", 25)):
+        station_file.write_text(text.replace('name = "test-sphere"',
+                                             f'name = "test-sphere"\nrealtime_priority = {value}'))
+        assert load_station(station_file).realtime_priority == expected
+    for bad in ("100", "-1", "true", '"high"', "5.5"):
+        station_file.write_text(text.replace('name = "test-sphere"',
+                                             f'name = "test-sphere"\nrealtime_priority = {bad}'))
+        _, problems = check_station(station_file)
+        assert [p.key for p in problems] == ["station.realtime_priority"], (bad, problems)
+        assert "LimitRTPRIO" in problems[0].message and "0 to sample" in problems[0].message
+
+
+def test_serve_takes_the_priority_from_its_option_over_the_station_file() -> None:
+    import argparse
+
+    from spherelab.daemon.cli_serve import register
+
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["serve", "--station", "s.toml"])
+    assert args.realtime_priority is None  # the station file's
+    args = parser.parse_args(["serve", "--station", "s.toml", "--realtime-priority", "0"])
+    assert args.realtime_priority == 0
+    with pytest.raises(SystemExit):
+        parser.parse_args(["serve", "--station", "s.toml", "--realtime-priority", "120"])
