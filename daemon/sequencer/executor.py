@@ -998,7 +998,7 @@ class Sequencer:
             with rt.normal():
                 return store.files.get(sha256)
 
-        def calibration_record(cid: int) -> tuple[dict[str, Any], bytes]:
+        def calibration_record(cid: int) -> tuple[Any, bytes]:
             with rt.normal():
                 return store.get_calibration(cid), store.calibration_payload(cid)
 
