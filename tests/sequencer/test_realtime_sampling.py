@@ -8,7 +8,12 @@ call is made.  Needs a process allowed to use SCHED_FIFO (root here)."""
 from __future__ import annotations
 
 import os
+import shutil
+import subprocess
+import sys
+import textwrap
 import threading
+from pathlib import Path
 
 import pytest
 from labkit import Lab
@@ -145,3 +150,41 @@ def test_realtime_priority_zero_samples_under_the_normal_scheduler(tmp_path,
         assert seen["burst"] and {p for _, p in seen["burst"]} == {os.SCHED_OTHER}
     finally:
         lab.close()
+
+
+# the sequencer in a child without CAP_SYS_NICE (root's dropped from its bounding set by
+# setpriv, as the unit's empty CapabilityBoundingSet= does) and with RLIMIT_RTPRIO 0, as under a
+# unit without LimitRTPRIO=: it asks for priority 10
+_UNPRIVILEGED = textwrap.dedent("""
+    import logging, resource, sys
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))
+    sys.path.insert(0, sys.argv[2])
+    from pathlib import Path
+    from labkit import Lab
+    from test_realtime_sampling import PROBE
+    from spherelab.daemon.sequencer.executor import wait_for
+    lab = Lab(Path(sys.argv[1]), definitions={"rt_probe": PROBE}, realtime_priority=10)
+    try:
+        run = wait_for(lab.store, lab.submit("rt_probe"), ("completed", "failed"),
+                       timeout_s=300)
+        print("RESULT", run["state"], lab.sequencer.realtime.available, flush=True)
+    finally:
+        lab.close()
+""")
+SETPRIV = shutil.which("setpriv")
+
+
+@pytest.mark.requires(None if os.geteuid() != 0 or SETPRIV else
+                      "no setpriv (util-linux) to drop root's CAP_SYS_NICE")
+def test_a_daemon_that_may_not_use_real_time_warns_once_and_runs(tmp_path) -> None:
+    drop = ([SETPRIV, "--bounding-set", "-sys_nice", "--inh-caps", "-sys_nice"]
+            if os.geteuid() == 0 else [])
+    r = subprocess.run([*drop, sys.executable, "-c", _UNPRIVILEGED, str(tmp_path),
+                        str(Path(__file__).parent)],
+                       capture_output=True, text=True, timeout=600, cwd=str(tmp_path))
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "RESULT completed False" in r.stdout, r.stdout + r.stderr
+    warned = [ln for ln in r.stderr.splitlines() if "real-time sampling is off" in ln]
+    assert len(warned) == 1 and warned[0].startswith("WARNING"), r.stderr
+    assert "RLIMIT_RTPRIO is 0" in warned[0] and "LimitRTPRIO=10" in warned[0]
