@@ -265,7 +265,8 @@ class CalibrationIn(Strict):
 
 
 class CalibrationOut(BaseModel):
-    id: int
+    id: int | None = Field(description="null for a record the station file names (it is not "
+                           "in the store; upload it to give it an id)")
     kind: str
     name: str
     provenance: dict[str, Any]
@@ -273,7 +274,9 @@ class CalibrationOut(BaseModel):
     valid_until: str | None
     payload_sha256: str
     summary: dict[str, Any]
-    created_at: str
+    created_at: str | None
+    source: str | None = Field(None, description="upload, run:ID (made by that run) or "
+                               "station (named in the station file); in the listing")
     station: str | None = Field(None, description="the station whose sphere it describes; "
                                 "null: shared by every station (a lamp's record)")
     # in the listing (docs/calibrations.md): the name a run looks the record up by, the

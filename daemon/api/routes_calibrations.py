@@ -14,9 +14,10 @@ from pydantic import Field
 
 from ..reports.imports import FILE_KINDS, MEDIA_TYPES, FileImportError, payload_from_file
 from ..sequencer.recompute import recompute
-from ..storage import CALIBRATION_KINDS
+from ..sequencer.records import canonical, record_source, sha256, station_kind
+from ..storage import CALIBRATION_KINDS, SHARED_CALIBRATION_KINDS
 from .calibrations import CalibrationInvalid, validate_payload
-from .deps import API, INT64_MAX, Admin, Kind, Operator, RunId, StoreDep, Viewer
+from .deps import API, INT64_MAX, Admin, Kind, Operator, RunId, ServiceDep, StoreDep, Viewer
 from .models import CalibrationDetail, CalibrationIn, CalibrationOut, RunResult, Strict
 from .problems import Problem
 from .problems import problem_responses as R
@@ -41,18 +42,67 @@ def _kind(kind: str) -> str:
     responses=R(401, 403, 404),
 )
 def list_calibrations(
-    kind: Kind, _: Viewer, store: StoreDep, valid_now: Annotated[bool, Query()] = False
+    kind: Kind, _: Viewer, store: StoreDep, service: ServiceDep,
+    valid_now: Annotated[bool, Query()] = False
 ) -> list[dict[str, Any]]:
     """Every record of the kind, newest first, superseded ones too: each with ``slot`` (what a
-    run looks it up by), ``superseded_by`` (the newer record that took its place), ``expired``
-    and ``current`` (the one a run starting now uses; docs/calibrations.md).  ``valid_now``
-    keeps only records within their validity now."""
+    run looks it up by), ``source`` (``upload``, ``run:ID``, or ``station`` for a record the
+    station file names, which has no id), ``superseded_by`` (the newer record that took its
+    place), ``expired`` and ``current`` (the one a run starting now uses; docs/calibrations.md).
+    The station file's records come last.  ``valid_now`` keeps only records within their
+    validity now."""
     now = dt.datetime.now(dt.UTC)
-    rows = store.calibration_history(_kind(kind), at=now)
+    rows = [{**c, "source": record_source(c)}
+            for c in store.calibration_history(_kind(kind), at=now)]
     if valid_now:
         valid = {c["id"] for c in store.list_calibrations(kind, valid_at=now)}
         rows = [c for c in rows if c["id"] in valid]
+    station = getattr(getattr(service.executor, "station", None), "calibrations", None)
+    if isinstance(station, dict):
+        rows.extend(_station_rows(kind, station, store, now, valid_now))
     return rows
+
+
+def _station_rows(kind: str, records: dict[str, dict[str, Any]], store: Any,
+                  now: dt.datetime, valid_now: bool) -> list[dict[str, Any]]:
+    """The station file's records of ``kind`` as the listing shows them: current where the
+    store has no record begun in their slot (the rule runs follow), else superseded by the
+    store's."""
+    resolved = store.resolve_calibrations(now)
+    out = []
+    for slot, rec in records.items():
+        if station_kind(slot, rec) != kind:
+            continue
+        until = rec.get("valid_until")
+        expired = bool(until) and _after(now, str(until))
+        if valid_now and (expired or _after(str(rec.get("valid_from") or ""), now)):
+            continue
+        newer = resolved.get(slot, {})
+        holder = newer.get("record") or newer.get("expired")
+        out.append({
+            "id": None, "kind": kind, "name": slot, "slot": slot, "source": "station",
+            "provenance": rec.get("provenance") or {"source": "station file"},
+            "valid_from": str(rec.get("valid_from") or ""), "valid_until": until,
+            "payload_sha256": sha256(canonical(rec)), "summary": {}, "created_at": None,
+            "station": None if kind in SHARED_CALIBRATION_KINDS else store.station,
+            "current": holder is None,
+            "superseded_by": holder["id"] if holder else None, "expired": expired,
+        })
+    return out
+
+
+def _after(a: dt.datetime | str, b: dt.datetime | str) -> bool:
+    """a > b for ISO 8601 strings or datetimes; a string that does not parse is never after."""
+    def t(x: dt.datetime | str) -> dt.datetime | None:
+        if isinstance(x, dt.datetime):
+            return x
+        try:
+            v = dt.datetime.fromisoformat(x.replace("Z", "+00:00"))
+        except ValueError:
+            return None
+        return v if v.tzinfo else v.replace(tzinfo=dt.UTC)
+    ta, tb = t(a), t(b)
+    return ta is not None and tb is not None and ta > tb
 
 
 @router.get(

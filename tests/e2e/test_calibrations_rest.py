@@ -83,6 +83,11 @@ def test_the_station_holds_only_certificates(lab: LabDaemon) -> None:
     assert not kinds & {"srdf", "sphere_t_rel", "camera_intrinsics", "flat_field"}, kinds
     for kind in ("srdf", "sphere_t_rel", "camera_intrinsics", "flat_field"):
         assert lab.api.get(f"/calibrations/{kind}") == [], kind
+    # what the station file does hold is listed, as the record a run starting now uses
+    (s_rel,) = lab.api.get("/calibrations/photometer_s_rel")
+    assert s_rel["source"] == "station" and s_rel["id"] is None, s_rel
+    assert s_rel["current"] and s_rel["superseded_by"] is None and not s_rel["expired"]
+    assert s_rel["slot"] == "photometer_s_rel" and len(s_rel["payload_sha256"]) == 64
 
 
 def test_the_dry_run_is_refused_naming_the_missing_records(blank: dict[str, Any]) -> None:

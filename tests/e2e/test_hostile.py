@@ -38,7 +38,8 @@ def snapshot(lab: LabDaemon) -> dict[str, Any]:
     runs = admin.get("/runs", params={"limit": 1000})["items"]
     return {
         "runs": sorted((r["id"], r["protocol"]) for r in runs),
-        "calibrations": {k: sorted(c["id"] for c in admin.get(f"/calibrations/{k}"))
+        "calibrations": {k: sorted((c["id"] or 0, c["payload_sha256"])  # station file: no id
+                                   for c in admin.get(f"/calibrations/{k}"))
                          for k in CALIBRATION_KINDS},
         "lamps": sorted(lamp["name"] for lamp in admin.get("/lamps")),
         "files": sorted(str(p.relative_to(lab.state)) for p in lab.state.rglob("*")

@@ -51,8 +51,18 @@ def test_calibrations_uploaded_are_listed(lab: LabDaemon) -> None:
     for key, path in lab.calibration_files().items():
         record_kind = json.loads(path.read_text(encoding="utf-8"))["kind"]
         kind = RECORD_KINDS.get(record_kind, record_kind)
-        names = [c["name"] for c in lab.api.get(f"/calibrations/{kind}")]
+        listed = lab.api.get(f"/calibrations/{kind}")
+        names = [c["name"] for c in listed]
         assert f"default-{key.replace('.', '-')}" in names, (key, names)
+        # the station file's own record of the slot is listed too, after the store's, and
+        # marked superseded by the upload (the store's newest valid record wins)
+        uploaded = next(c for c in listed if c["name"] == f"default-{key.replace('.', '-')}")
+        assert uploaded["source"] == "upload" and uploaded["current"], uploaded
+        station = [c for c in listed if c["source"] == "station"
+                   and c["slot"] == uploaded["slot"]]
+        assert len(station) == 1 and station[0]["id"] is None, (key, listed)
+        assert station[0]["superseded_by"] == uploaded["id"] and not station[0]["current"]
+        assert listed.index(station[0]) > listed.index(uploaded)
 
 
 def test_dry_run_is_valid_and_estimates_a_night(queue: dict[str, Any]) -> None:

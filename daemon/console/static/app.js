@@ -636,8 +636,9 @@ async function inventoryPage(view) {
     let recs = [];
     try { recs = await api.get(`/calibrations/${kind}`); } catch (e) { calRows.push(h("tr", {}, h("td", { colspan: 6 }, `${kind}: ${e.message}`))); continue; }
     for (const c of recs) {
-      const status = c.expired ? "expired" : c.superseded_by ? `superseded by ${c.superseded_by}` : c.current ? "current" : "valid";
-      calRows.push(h("tr", { class: c.expired ? "expired" : "", "data-calibration": c.id },
+      const status = (c.expired ? "expired" : c.superseded_by ? `superseded by ${c.superseded_by}` : c.current ? "current" : "valid")
+        + (c.source === "station" ? " (station file)" : "");
+      calRows.push(h("tr", { class: c.expired ? "expired" : "", "data-calibration": c.id ?? `station:${c.name}` },
         h("td", {}, kind), h("th", { scope: "row" }, c.name), h("td", {}, c.slot || "–"),
         h("td", {}, (c.valid_from || "").slice(0, 10)), h("td", {}, c.valid_until ? c.valid_until.slice(0, 10) : "open"),
         h("td", {}, h("span", { class: `validity v-${c.expired ? "expired" : c.current ? "current" : "other"}` }, status))));
