@@ -18,8 +18,9 @@ Pipeline
    is split into ``supersample²`` sub-directions; each is taken to its wall point (the inverse of
    (4.26)–(4.28): ``direction_to_world`` then ``FisheyeCamera.project``), so a frame is resampled
    onto the grid by one ``cv2.remap`` and a block mean. Sub-directions the camera cannot see
-   (outside the image circle, behind a baffle, the holder or its rod) and those whose direct light
-   an occluder blocks are flagged; the indirect-light estimate uses the second set.
+   (outside the image circle, behind a baffle, the holder or its rod, or in a port: no wall
+   there) and those whose direct light an occluder blocks are flagged; the indirect-light
+   estimate uses the second set.
 4. Direct/indirect separation (:meth:`FisheyePipeline.distribution`): the DUT image is divided by a
    reference image of the auxiliary lamp alone (its direct light is baffled, so it lights the
    wall with inter-reflected light only, ∝ ρ(P)·camera response); the ratio is then
@@ -143,6 +144,18 @@ class ShadowCone:
 
 
 @dataclass(frozen=True)
+class Port:
+    """An opening in the wall: the directions within ``radius_deg`` of (θ, φ) seen from the
+    centre. There is no wall there — the camera sees into the port (dark, or whatever lies
+    beyond it) — so no sub-direction in it is used for the DUT's light or the indirect level."""
+
+    name: str
+    theta_deg: float
+    phi_deg: float
+    radius_deg: float
+
+
+@dataclass(frozen=True)
 class AuxiliaryLamp:
     """The auxiliary lamp as the sphere's drawing declares it: a point source at
     ``position_m`` (world, m) radiating alike in every direction, behind the occluder named
@@ -158,16 +171,19 @@ class AuxiliaryLamp:
 class SphereGeometry:
     """The sphere radius, the objects inside it that cast shadows or hide the wall, wall
     regions known to lie in shadow, the auxiliary lamp (None: not declared, its light taken as
-    inter-reflected only) and the wall's mean reflectance (None: not declared)."""
+    inter-reflected only), the wall's mean reflectance (None: not declared) and the ports (the
+    wall's openings, never used as wall)."""
 
     radius_m: float
     occluders: tuple[Disc | Rod, ...] = ()
     shadows: tuple[ShadowCone, ...] = ()
     auxiliary: AuxiliaryLamp | None = None
     wall_reflectance: float | None = None
+    ports: tuple[Port, ...] = ()
 
 
-def _cone_shadow(wall: FloatArray, cones: Sequence[ShadowCone], margin_deg: float) -> BoolArray:
+def _cone_shadow(wall: FloatArray, cones: Sequence[ShadowCone | Port],
+                 margin_deg: float) -> BoolArray:
     out = np.zeros(wall.shape[:-1], bool)
     if not cones:
         return out
@@ -199,6 +215,9 @@ def geometry_to_record(geometry: SphereGeometry) -> dict[str, Any]:
                                     "baffle": aux.baffle}
     if geometry.wall_reflectance is not None:
         record["wall_reflectance"] = geometry.wall_reflectance
+    if geometry.ports:
+        record["ports"] = [{"name": p.name, "theta_deg": p.theta_deg, "phi_deg": p.phi_deg,
+                            "radius_deg": p.radius_deg} for p in geometry.ports]
     return record
 
 
@@ -235,8 +254,17 @@ def geometry_from_record(
                     f"{source}: auxiliary_lamp.baffle {aux.baffle!r} names no occluder; declare "
                     "the auxiliary lamp's baffle among the occluders")
         rho = record.get("wall_reflectance")
-        return SphereGeometry(float(record["radius_m"]), tuple(occ), cones, aux,
-                              None if rho is None else float(rho))
+        rs = float(record["radius_m"])
+        ports = []
+        for p in record.get("ports", []):
+            if "radius_deg" in p:
+                radius_deg = float(p["radius_deg"])
+            else:  # the opening's radius in metres: the half-angle it subtends at the centre
+                radius_deg = math.degrees(math.asin(min(float(p["radius_m"]) / rs, 1.0)))
+            ports.append(Port(str(p["name"]), float(p["theta_deg"]), float(p["phi_deg"]),
+                              radius_deg))
+        return SphereGeometry(rs, tuple(occ), cones, aux, None if rho is None else float(rho),
+                              tuple(ports))
     except (KeyError, TypeError, ValueError) as exc:
         raise CalibrationFileError(f"{source}: bad or missing key {exc}; see "
                                    "geometry_to_record for the layout") from None
@@ -752,15 +780,22 @@ def _grid_check(
     return th, ph, float(step)
 
 
+# build_lut's default edge margin over the sphere's radius: 1 cm on a 0.825 m sphere
+MARGIN_PER_RADIUS = 0.0121
+
+
 def build_lut(camera: FisheyeCamera, geometry: SphereGeometry, shape: tuple[int, int],
               theta_deg: ArrayLike, phi_deg: ArrayLike, *, supersample: int = 4,
-              margin_m: float = 0.01, edge_px: int = 2,
+              margin_m: float | None = None, edge_px: int = 2,
               max_theta_oa_deg: float = 86.0) -> FisheyeLut:
     """Precompute the pixel of every grid sub-direction and its role (see the module docstring).
 
     ``shape`` (height, width) of the frames; ``theta_deg``/``phi_deg`` the analysis grid (the
     SRDF's, closed in φ); ``margin_m`` grows the occluders for visibility and shrinks them for
-    the shadow core, so no sub-direction near an edge is used; ``edge_px`` does the same in the
+    the shadow core, and grows the ports, so no sub-direction near an edge is used (default
+    :data:`MARGIN_PER_RADIUS` of the sphere's radius: the occluders and ports of a drawing scale
+    with its sphere, and a fixed 1 cm would take half of a 0.5 m sphere's 2 cm baffle from its
+    shadow core and swallow the shadow beside a port); ``edge_px`` does the same in the
     image — a sub-direction within that many pixels of an occluder, the image-circle rim or a
     shadow edge is not used, because bilinear resampling there mixes both sides (a metric
     margin alone is too thin at low resolution); ``max_theta_oa_deg`` drops the image rim, where
@@ -774,6 +809,8 @@ def build_lut(camera: FisheyeCamera, geometry: SphereGeometry, shape: tuple[int,
         raise ShapeMismatchError(f"supersample is {supersample!r}; pass an integer ≥ 1")
     h, w = (int(shape[0]), int(shape[1]))
     th, ph, step = _grid_check(theta_deg, phi_deg)
+    if margin_m is None:
+        margin_m = MARGIN_PER_RADIUS * geometry.radius_m
     n_t, n_p = th.size, ph.size - 1
     s = supersample
     offsets = ((np.arange(s) + 0.5) / s - 0.5) * step
@@ -808,8 +845,11 @@ def build_lut(camera: FisheyeCamera, geometry: SphereGeometry, shape: tuple[int,
     wide, core = _blocked_by(np.zeros(3), wall.reshape(-1, 3), occ, (margin_m, -margin_m))
     shadow_wide = wide.reshape(x.shape) | _cone_shadow(wall, geometry.shadows, margin_deg)
     shadow_core = core.reshape(x.shape) | _cone_shadow(wall, geometry.shadows, -margin_deg)
-    usable = visible & ~shadow_wide
-    indirect = visible & shadow_core
+    # a port is no wall: its sub-directions (the opening grown by the margin) serve neither the
+    # DUT's light nor the indirect level
+    port = _cone_shadow(wall, geometry.ports, margin_deg)
+    usable = visible & ~shadow_wide & ~port
+    indirect = visible & shadow_core & ~port
     if edge_px > 0:
         # the same roles per pixel, from the pixels' own rays (4.26)–(4.28), then grown/shrunk
         xi = np.clip(np.rint(np.nan_to_num(x, nan=0.0)), 0, w - 1).astype(np.intp)
@@ -822,7 +862,7 @@ def build_lut(camera: FisheyeCamera, geometry: SphereGeometry, shape: tuple[int,
         marks[yi[open_], xi[open_]] = 1
         wanted: NDArray[np.bool_] = cv2.dilate(marks, kernel).astype(bool)
         blocked, shaded = _pixel_roles(camera, geometry, (h, w), x, y, inside,
-                                       hidden_by | shadow_wide, edge_px, wanted)
+                                       hidden_by | shadow_wide | port, edge_px, wanted)
         near_blocked = cv2.dilate(blocked.astype(np.uint8), kernel).astype(bool)
         near_shaded = cv2.dilate(shaded.astype(np.uint8), kernel).astype(bool)
         deep_shaded = cv2.erode(shaded.astype(np.uint8), kernel).astype(bool)
@@ -858,9 +898,10 @@ _TILE_PX = 16
 def _pixel_roles(camera: FisheyeCamera, geometry: SphereGeometry, shape: tuple[int, int],
                  x: FloatArray, y: FloatArray, inside: BoolArray, near_occluder: BoolArray,
                  edge_px: int, wanted: BoolArray | None = None) -> tuple[BoolArray, BoolArray]:
-    """Per pixel: ``blocked`` (outside the image circle, or its ray from the camera hits an
-    occluder) and ``shaded`` (its wall point in an occluder's shadow from the centre, or a
-    shadow cone), as the edge test of :func:`build_lut` needs them.
+    """Per pixel: ``blocked`` (outside the image circle, its ray from the camera hits an
+    occluder, or its wall point lies in a port) and ``shaded`` (its wall point in an
+    occluder's shadow from the centre, or a shadow cone), as the edge test of
+    :func:`build_lut` needs them.
 
     Only the image tiles where they can be true near a used sub-direction are computed: those
     holding a sub-direction flagged with the grown occluders (``near_occluder``) or on the rim
@@ -899,7 +940,7 @@ def _pixel_roles(camera: FisheyeCamera, geometry: SphereGeometry, shape: tuple[i
     circle = np.isfinite(wall_px[:, 0])
     wall_px = np.where(circle[:, None], wall_px, direction_to_world(90.0, 0.0, rs))
     (b,) = _blocked_by(camera.position_m, wall_px - camera.position_m, occ, (0.0,))
-    b |= ~circle
+    b |= ~circle | _cone_shadow(wall_px, geometry.ports, 0.0)  # a port: no wall to see
     (sh,) = _blocked_by(np.zeros(3), wall_px, occ, (0.0,))
     sh = (sh | _cone_shadow(wall_px, geometry.shadows, 0.0)) & ~b
     blocked[yi, xi] = b

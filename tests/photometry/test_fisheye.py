@@ -228,6 +228,14 @@ def test_geometry_record_round_trip_and_errors():
                                fe.Rod("b", (0, 0, 0.2), (0, 0, RS), 0.01)),
                           (fe.ShadowCone("c", 90.0, 0.0, 8.0),))
     assert fe.geometry_from_record(json.loads(json.dumps(fe.geometry_to_record(g)))) == g
+    # the drawing's ports, by the angle they subtend at the centre or their radius in metres
+    with_ports = fe.SphereGeometry(RS, g.occluders, g.shadows,
+                                   ports=(fe.Port("aux", 90.0, 0.0, 2.5),))
+    assert fe.geometry_from_record(json.loads(json.dumps(
+        fe.geometry_to_record(with_ports)))) == with_ports
+    port_m = fe.geometry_from_record({"radius_m": RS, "ports": [
+        {"name": "p", "theta_deg": 90.0, "phi_deg": 45.0, "radius_m": 0.05}]}).ports[0]
+    assert port_m.radius_deg == pytest.approx(math.degrees(math.asin(0.05 / RS)))
     with pytest.raises(fe.CalibrationFileError, match="kind 'cube'"):
         fe.geometry_from_record({"radius_m": 1.0, "occluders": [{"kind": "cube"}]})
     with pytest.raises(fe.CalibrationFileError, match="radius_m"):
@@ -276,6 +284,47 @@ def test_lut_hides_the_camera_port_and_the_baffle_and_finds_the_shadow(lut):
     ind_cells = lut.indirect.reshape(181, s, 360, s).any(axis=(1, 3))
     assert th[:, :-1][ind_cells].max() < math.degrees(math.atan(0.25))
     assert not seen[:14].any()
+
+
+# a port in the camera's view on the lit wall, and one in the holder's shadow at the top
+PORTS = (fe.Port("side port", 60.0, 30.0, 5.0), fe.Port("top port", 4.0, 90.0, 3.0))
+
+
+def _angle_to(th_deg, ph_deg, port):
+    d = direction_to_world(th_deg, ph_deg)
+    return np.degrees(np.arccos(np.clip(d @ direction_to_world(port.theta_deg, port.phi_deg),
+                                        -1.0, 1.0)))
+
+
+def test_lut_uses_no_direction_in_a_port():
+    """A port is no wall: nothing in it (grown by the margin) is usable or indirect, and the
+    rest of the wall keeps its roles."""
+    cam = _camera()
+    plain = fe.build_lut(cam, GEOM, (SIZE, SIZE), TH, PH, supersample=1)
+    geom = fe.SphereGeometry(RS, GEOM.occluders, ports=PORTS)
+    lut = fe.build_lut(cam, geom, (SIZE, SIZE), TH, PH, supersample=1)
+    tt, pp = np.meshgrid(TH, PH[:-1], indexing="ij")
+    margin = math.degrees(fe.MARGIN_PER_RADIUS)  # the default margin, as an angle
+    side, top = (_angle_to(tt, pp, p) for p in PORTS)
+    in_side, in_top = side < PORTS[0].radius_deg + margin, top < PORTS[1].radius_deg + margin
+    # without the ports both are wall the pipeline would use (lit wall, the holder's shadow)
+    assert plain.usable[in_side].all() and plain.indirect[in_top].any()
+    assert not lut.usable[in_side].any() and not lut.indirect[in_side].any()
+    assert not lut.usable[in_top].any() and not lut.indirect[in_top].any()
+    away = (side > PORTS[0].radius_deg + 4) & (top > PORTS[1].radius_deg + 4)
+    np.testing.assert_array_equal(lut.usable[away], plain.usable[away])
+    np.testing.assert_array_equal(lut.indirect[away], plain.indirect[away])
+
+
+def test_lut_margin_scales_with_the_sphere():
+    # the default margin is MARGIN_PER_RADIUS of the radius (1 cm on the 0.825 m sphere)
+    cam = _camera()
+    default = fe.build_lut(cam, GEOM, (SIZE, SIZE), TH, PH, supersample=1)
+    explicit = fe.build_lut(cam, GEOM, (SIZE, SIZE), TH, PH, supersample=1,
+                            margin_m=fe.MARGIN_PER_RADIUS * RS)
+    np.testing.assert_array_equal(default.usable, explicit.usable)
+    np.testing.assert_array_equal(default.indirect, explicit.indirect)
+    assert fe.MARGIN_PER_RADIUS * RS == pytest.approx(0.01, rel=0.01)
 
 
 def test_cached_lut_is_built_once_per_geometry(tmp_path):
@@ -447,6 +496,45 @@ def test_pipeline_recovers_a_known_distribution_and_its_ks(lut):
     ks_true = spatial_correction(TH, PH, srdf, std, truth)
     ks = fe.spatial_correction_from_distribution(dist, srdf, std)
     assert ks == pytest.approx(ks_true, rel=2e-4)
+
+
+def test_pipeline_is_not_misled_by_a_dark_port():
+    """The camera sees into a port: no wall, no light in either frame, only the sensor's noise.
+    Declared in the geometry it is left out and the distribution is right; taken as wall, the
+    noise over noise there is the indirect level's and the distribution's."""
+    cam = _camera()
+    geom = fe.SphereGeometry(RS, GEOM.occluders, ports=PORTS)
+    rng = np.random.default_rng(11)
+    response = np.ones((SIZE, SIZE))
+    th, ph = cam.pixel_directions(pixel_grid(SIZE, SIZE))
+    ok = np.isfinite(th)
+    t0, p0 = np.where(ok, th, 0.0), np.where(ok, ph, 0.0)
+    hole = ok & ((_angle_to(t0, p0, PORTS[0]) < PORTS[0].radius_deg)
+                 | (_angle_to(t0, p0, PORTS[1]) < PORTS[1].radius_deg))
+
+    def intensity(t, p):
+        return 1.0 + 0.5 * np.maximum(-np.cos(np.radians(t)), 0.0)
+
+    def frame(light):
+        img = np.where(hole, 0.0, light)
+        return img + 1e-3 * light[ok].mean() * rng.standard_normal(img.shape) * ok
+
+    dut = frame(_render(cam, geom, intensity, lambda t, p: 0.97 + 0 * t, response, 3.0))
+    ref = frame(_render(cam, geom, lambda t, p: 0 * t, lambda t, p: 0.97 + 0 * t, response,
+                        2.0))
+    zero = np.zeros((SIZE, SIZE))
+    tt, pp = _mesh()
+    closeness = {}
+    for name, g in (("declared", geom), ("taken as wall", GEOM)):
+        lut = fe.build_lut(cam, g, (SIZE, SIZE), TH, PH, supersample=1)
+        pipe = fe.FisheyePipeline(lut, dark=zero, flat=response, reference=ref,
+                                  reference_dark=zero)
+        dist = pipe.distribution(dut)
+        closeness[name] = fe.closeness_score(TH, PH, dist.intensity_per_lm, intensity(tt, pp))
+        if name == "declared":
+            assert dist.indirect_ratio == pytest.approx(3.0 / 2.0, rel=2e-3)
+    assert closeness["declared"] > 99.5
+    assert closeness["taken as wall"] < closeness["declared"] - 0.5
 
 
 def test_pipeline_typed_errors(lut):
