@@ -1035,6 +1035,11 @@ def aux_direct_shape(lut: FisheyeLut) -> NDArray[np.float32] | None:
     return np.where(lit & (cos > 0), rs * rs * cos / d2, 0.0).astype(np.float32)
 
 
+# a sub-direction whose reference (flat-corrected) is below this share of the wall's median
+# is taken as no lit wall (FisheyePipeline)
+_MIN_REFERENCE_LEVEL = 0.2
+
+
 class FisheyePipeline:
     """Dark, flat field (4.29) and reference image prepared once; then frame → distribution.
 
@@ -1055,6 +1060,14 @@ class FisheyePipeline:
         r_s = lut.remap(np.asarray(reference, np.float32)) - lut.remap(
             np.asarray(reference_dark, np.float32))
         good = (f_s > 0.05) & (r_s > 0)
+        # the auxiliary lamp lights every wall point at least by inter-reflection: a
+        # sub-direction the reference shows far below the wall's median (flat-corrected) is no
+        # lit wall — a hole the geometry does not list — and its ratio would be noise over noise
+        with np.errstate(divide="ignore", invalid="ignore"):
+            level = np.where(good, r_s / np.where(good, f_s, 1.0), 0.0)
+        seen_level = level[lut.usable & good]
+        if seen_level.size:
+            good &= level > _MIN_REFERENCE_LEVEL * float(np.median(seen_level))
         self._valid = good
         usable = lut.usable & good
         indirect = lut.indirect & good

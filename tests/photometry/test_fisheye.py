@@ -498,10 +498,11 @@ def test_pipeline_recovers_a_known_distribution_and_its_ks(lut):
     assert ks == pytest.approx(ks_true, rel=2e-4)
 
 
-def test_pipeline_is_not_misled_by_a_dark_port():
+def test_pipeline_is_not_misled_by_a_dark_port(monkeypatch):
     """The camera sees into a port: no wall, no light in either frame, only the sensor's noise.
-    Declared in the geometry it is left out and the distribution is right; taken as wall, the
-    noise over noise there is the indirect level's and the distribution's."""
+    Declared in the geometry it is left out; undeclared, the reference's level there (far below
+    the wall's) leaves it out; with neither, the noise over noise there is the indirect level's
+    and the distribution's."""
     cam = _camera()
     geom = fe.SphereGeometry(RS, GEOM.occluders, ports=PORTS)
     rng = np.random.default_rng(11)
@@ -524,17 +525,25 @@ def test_pipeline_is_not_misled_by_a_dark_port():
                         2.0))
     zero = np.zeros((SIZE, SIZE))
     tt, pp = _mesh()
-    closeness = {}
-    for name, g in (("declared", geom), ("taken as wall", GEOM)):
-        lut = fe.build_lut(cam, g, (SIZE, SIZE), TH, PH, supersample=1)
-        pipe = fe.FisheyePipeline(lut, dark=zero, flat=response, reference=ref,
+    luts = {"declared": fe.build_lut(cam, geom, (SIZE, SIZE), TH, PH, supersample=1),
+            "undeclared": fe.build_lut(cam, GEOM, (SIZE, SIZE), TH, PH, supersample=1)}
+
+    def recovered(name):
+        """(c against the truth's 3/2 − 1, closeness)"""
+        pipe = fe.FisheyePipeline(luts[name], dark=zero, flat=response, reference=ref,
                                   reference_dark=zero)
         dist = pipe.distribution(dut)
-        closeness[name] = fe.closeness_score(TH, PH, dist.intensity_per_lm, intensity(tt, pp))
-        if name == "declared":
-            assert dist.indirect_ratio == pytest.approx(3.0 / 2.0, rel=2e-3)
-    assert closeness["declared"] > 99.5
-    assert closeness["taken as wall"] < closeness["declared"] - 0.5
+        return (dist.indirect_ratio / 1.5 - 1,
+                fe.closeness_score(TH, PH, dist.intensity_per_lm, intensity(tt, pp)))
+
+    for name in ("declared", "undeclared"):
+        c_err, close = recovered(name)
+        assert abs(c_err) < 2e-3 and close > 99.5, (name, c_err, close)
+    monkeypatch.setattr(fe, "_MIN_REFERENCE_LEVEL", 0.0)  # the reference level not checked
+    c_err, close = recovered("declared")
+    assert abs(c_err) < 2e-3 and close > 99.5
+    c_err, close = recovered("undeclared")
+    assert abs(c_err) > 1e-2 or close < 99.0, (c_err, close)
 
 
 def test_pipeline_typed_errors(lut):
