@@ -9,7 +9,8 @@ the absolute method's ks (3.12) with K_ext the SRDF at the beam's first hit, as
 (``truth.absolute_truth``), and against (3.12) of the lamp's own distribution with the same
 record (``ideal``: what a perfect distribution gives; its gap to the twin is the record's).
 
-Switches (cases, each against the ``base`` case: radiosity render, truth records):
+A case is ``base`` (radiosity render, truth records, the pipeline as it is) or switches joined
+by ``+`` (e.g. ``noise+no-ports``):
 
 * ``lab``: the camera renders the analysis' own image model;
 * ``ind-ref``: the reference frame made of the auxiliary lamp's inter-reflected light only and
@@ -17,17 +18,17 @@ Switches (cases, each against the ``base`` case: radiosity render, truth records
 * ``pose-fit``: the pose fitted from the auxiliary lamp's frame (``estimate_pose`` from pitch =
   roll = 0) handed to the analysis instead of the truth's — a diagnostic of this bench only;
 * ``mesh``: the twin's wall mesh 3× finer (``mesh_cells`` 2400);
-* ``margin-1cm``: the LUT's edge margin 1 cm as before (now ``fe.MARGIN_PER_RADIUS``·Rs,
+* ``margin-1cm``: the LUT's edge margin 1 cm as it was (now ``fe.MARGIN_PER_RADIUS``·Rs,
   3 mm here);
 * ``no-ports``: the ports left out of the geometry (the pipeline before it excluded them);
-* ``before``: both (the pipeline as it was);
+* ``no-guard``: the pipeline's reference-level test off (``fe._MIN_REFERENCE_LEVEL`` = 0);
+* ``before``: the three above (the pipeline as it was before decision 0017's small-sphere
+  section);
 * ``noise``: the frames as the sequencer captures them (``protocols.fisheye.capture``): the
   sensor's shot and read noise, dark and black level, Mono16, the exposure putting the
   brightest pixel (reference) or the 99.9th percentile (DUT) at 0.7 of full scale, 16 frames
-  averaged less a 4-frame dark; ``noise-margin-1cm``, ``noise-no-ports``, ``noise-before``
-  with the switches above;
-  ``noise-ref`` / ``noise-dut`` only that frame as captured; ``noise-64`` 64 frames;
-  ``noise-lab`` on the lab render.
+  averaged less a 4-frame dark; ``noise-ref`` / ``noise-dut`` only that frame as captured,
+  ``noise-64`` 64 frames.
 
     .venv/bin/python bench/fisheye_small_ks.py [size_px] [case ...]
 """
@@ -53,9 +54,8 @@ from spherelab.simulators.lab import VirtualLab
 from spherelab.simulators.records import station_records
 
 SCENARIO = Path(__file__).resolve().parents[1] / "simulators" / "scenarios" / "small.toml"
-CASES = ("base", "lab", "ind-ref", "pose-fit", "mesh", "margin-1cm", "no-ports", "before",
-         "noise", "noise-ref", "noise-dut", "noise-64", "noise-lab", "noise-margin-1cm",
-         "noise-no-ports", "noise-before")
+SWITCHES = ("lab", "ind-ref", "pose-fit", "mesh", "margin-1cm", "no-ports", "no-guard",
+            "before", "noise", "noise-ref", "noise-dut", "noise-64")
 
 
 def _set(lab, clock, channel: str, current_a: float, voltage_v: float) -> None:
@@ -109,12 +109,27 @@ def _captured_now(sim, lab, clock, channel: str, lamp, percentile: float, n_fram
     return frames.astype(np.float32), dark.astype(np.float32)
 
 
-def run(case: str, size: int) -> list[tuple]:
+def run(case: str, size: int) -> tuple[list[tuple], str]:
+    on = set() if case == "base" else set(case.split("+"))
+    if "before" in on:
+        on |= {"margin-1cm", "no-ports", "no-guard"}
+    if on & {"noise-ref", "noise-dut", "noise-64"}:
+        on.add("noise")
+    guard = fe._MIN_REFERENCE_LEVEL
+    if "no-guard" in on:
+        fe._MIN_REFERENCE_LEVEL = 0.0
+    try:
+        return _run(on, size)
+    finally:
+        fe._MIN_REFERENCE_LEVEL = guard
+
+
+def _run(on: set[str], size: int) -> tuple[list[tuple], str]:
     clock = ManualClock()
-    lab = VirtualLab.from_scenario(_scenario(2400 if case == "mesh" else None), clock=clock,
+    lab = VirtualLab.from_scenario(_scenario(2400 if "mesh" in on else None), clock=clock,
                                    seed=1)
     sim = FisheyeCameraSim(lab, sensor=SensorModel(width=size, height=size), seed=7,
-                           render="lab" if case in ("lab", "noise-lab") else "radiosity")
+                           render="lab" if "lab" in on else "radiosity")
     lab.camera_sims = {"fisheye": sim}
     rec = station_records(lab, "all")
     theta = np.array(rec["srdf"]["theta_deg"])
@@ -123,14 +138,14 @@ def run(case: str, size: int) -> list[tuple]:
     ext = lab.lamp("reference")
     k_ext = compute.srdf_at(theta, phi, srdf, ext.first_hit_theta_deg, ext.first_hit_phi_deg)
     geometry = rec["sphere_geometry"]
-    if case == "ind-ref":
+    if "ind-ref" in on:
         geometry = {k: v for k, v in geometry.items()
                     if k not in ("auxiliary_lamp", "wall_reflectance")}
-    if case.endswith(("no-ports", "before")):  # the pipeline before it knew the wall's openings
+    if "no-ports" in on:  # the pipeline before it knew the wall's openings
         geometry = {k: v for k, v in geometry.items() if k != "ports"}
     camera_rec = rec["camera_intrinsics"]
     extra = ""
-    if case == "pose-fit":
+    if "pose-fit" in on:
         _aux_on(lab, clock)
         frame = sim.sphere_luminance() * sim.response
         _off(lab, "supply_aux")
@@ -141,7 +156,7 @@ def run(case: str, size: int) -> list[tuple]:
                  f"roll {est.roll_deg - camera_rec['roll_deg']:+.3f}° off the truth")
         camera_rec = {**camera_rec, "pitch_deg": est.pitch_deg, "roll_deg": est.roll_deg}
     options = {}
-    if case.endswith(("margin-1cm", "before")):
+    if "margin-1cm" in on:
         options["margin_m"] = 0.01
     lut = fe.build_lut(fe.camera_from_record(camera_rec), fe.geometry_from_record(geometry),
                        (size, size), theta, phi, **options)
@@ -153,7 +168,7 @@ def run(case: str, size: int) -> list[tuple]:
         lab.mount(dut)
         _aux_on(lab, clock)
         ref = sim.sphere_luminance()
-        if case == "ind-ref":
+        if "ind-ref" in on:
             sc = sim._scene
             x = sc.state()[1]
             term = sc._source("aux")[2]
@@ -168,15 +183,15 @@ def run(case: str, size: int) -> list[tuple]:
         img = sim.sphere_luminance()
         _off(lab, "supply_dut")
         clock.advance(600.0)
-        if case.startswith("noise"):
+        if "noise" in on:
             # the sphere scene of the camera renders the lab as it is now: light it again
-            n = 64 if case == "noise-64" else 16
+            n = 64 if "noise-64" in on else 16
             ref_f, ref_d = _captured_now(sim, lab, clock, "supply_aux", lab.lamp("aux"), 100.0,
                                          n)
             img_f, img_d = _captured_now(sim, lab, clock, "supply_dut", lamp, 99.9, n)
-            if case == "noise-ref":  # the DUT frame noise-free, on the reference's scale
+            if "noise-ref" in on:  # the DUT frame noise-free, on the reference's scale
                 img_f, img_d = (img * sim.response).astype(np.float32), zero
-            if case == "noise-dut":
+            if "noise-dut" in on:
                 ref_f, ref_d = (ref * sim.response).astype(np.float32), zero
             pipe = fe.FisheyePipeline(lut, dark=img_d, flat=flat, reference=ref_f,
                                       reference_dark=ref_d)
@@ -203,12 +218,14 @@ def main(argv: list[str]) -> int:
     size = int(argv[1]) if len(argv) > 1 else 256
     cases = argv[2:] or ["base"]
     for case in cases:
-        if case not in CASES:
-            print(f"unknown case {case!r}; use {', '.join(CASES)}")
+        bad = [w for w in case.split("+") if w not in SWITCHES] if case != "base" else []
+        if bad:
+            print(f"unknown switch {bad[0]!r}; use base or switches joined by +: "
+                  f"{', '.join(SWITCHES)}")
             return 2
         t0 = time.perf_counter()
         rows, extra = run(case, size)
-        kind = "as captured" if case.startswith("noise") else "noise-free"
+        kind = "as captured" if "noise" in case else "noise-free"
         print(f"{case} ({size}² px, {kind}) {extra}  [{time.perf_counter() - t0:.0f} s]")
         print("  DUT          ks(fisheye)  ks(twin)   vs twin    ideal vs twin  fisheye vs ideal"
               "  c         β       closeness")
