@@ -336,7 +336,9 @@ class TungstenLamp(Lamp):
         return s
 
     def blows_on(self, new_current_a: float, thermal_current_a: float) -> bool:
-        return new_current_a - thermal_current_a > self.max_step_a
+        # a filament does not tell 0.30000000000000004 − 0.2 from 0.1: a step of exactly
+        # max_step_a (to rounding) is safe, as the scenario says
+        return new_current_a - thermal_current_a > self.max_step_a * (1 + 1e-9) + 1e-12
 
     def safe_ramp_step_a(self, dwell_s: float) -> float:
         """The largest step of a staircase ramp with ``dwell_s`` between steps that never

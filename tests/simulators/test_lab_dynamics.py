@@ -251,6 +251,21 @@ def test_inrush_rule_boundary_is_max_step_above_the_thermal_current(vlab, manual
     assert vlab.lamp("std_1").open_filament
 
 
+def test_steps_of_exactly_max_step_are_safe_whatever_the_float_rounding(vlab, manual_clock):
+    """A staircase of max_step_a steps, each after the filament caught up, is what the
+    scenario calls safe; 0.1 + 0.2 = 0.30000000000000004 must not blow it."""
+    vlab.mount("std_1")
+    step, cur = STD["max_step_a"], 0.0
+    overshoot = False
+    for _ in range(9):
+        prev, cur = cur, cur + step
+        overshoot |= cur - prev > step  # the rounding the rule must not count
+        vlab.set_supply("supply_std", output_on=True, voltage_set_v=30.0, current_set_a=cur)
+        manual_clock.advance(100 * STD["filament_tau_s"])
+        assert not vlab.lamp("std_1").open_filament, cur
+    assert overshoot  # the staircase did contain a step a hair above max_step_a
+
+
 def test_the_thermal_current_follows_with_the_filament_time_constant(vlab, manual_clock):
     vlab.mount("std_1")
     step = STD["max_step_a"]
