@@ -336,6 +336,11 @@ def _quiet(fn: Callable[..., Any], *args: Any) -> None:
         pass
 
 
+# a [calibrations.GROUP] table's records take the slot the store gives the same kind
+# (daemon/storage: record_slot), so an uploaded record of the slot takes their place
+GROUP_SLOT = {"spectrometers": "spectrometer_certificate"}
+
+
 def _load_calibrations(base: Path, table: dict[str, Any]) -> dict[str, dict[str, Any]]:
     out: dict[str, dict[str, Any]] = {}
 
@@ -361,7 +366,7 @@ def _load_calibrations(base: Path, table: dict[str, Any]) -> dict[str, dict[str,
         if isinstance(spec, dict) and "path" not in spec:
             # a table of records per item: [calibrations.standard_lamps] std_1 = "…" is the
             # record "standard_lamp.std_1"
-            singular = name[:-1] if name.endswith("s") else name
+            singular = GROUP_SLOT.get(name, name[:-1] if name.endswith("s") else name)
             for item, path in spec.items():
                 load(f"{singular}.{item}", path)
         else:

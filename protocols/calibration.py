@@ -325,8 +325,8 @@ def reduce_srdf_scan(scan: dict[str, list[float]], monitor: dict[str, list[float
 # --- spectral throughput (3.8) -----------------------------------------------------------------
 
 def _spectrometer_certificate(ctx: StepContext) -> dict[str, Any]:
-    # by kind: the station file's [calibrations.spectrometers] table names its records
-    # "spectrometer.NAME", the store's slot is "spectrometer_certificate.NAME"
+    # by kind or slot: the station file's [calibrations.spectrometers] and the store's records
+    # share the slot "spectrometer_certificate.NAME" (the run resolved which one stands)
     certs = [rec for key, rec in sorted(ctx.calibrations.items())
              if rec.get("kind") == "spectrometer_certificate"
              or key.startswith("spectrometer_certificate.")]

@@ -61,3 +61,28 @@ def test_lamp_certificates_are_one_slot_per_lamp(store: Store) -> None:
     history = {c["id"]: c for c in store.calibration_history("lamp_certificate", at=T0)}
     assert history[a]["current"] and history[b]["current"]
     assert history[a]["superseded_by"] is None
+
+
+def test_an_uploaded_spectrometer_certificate_takes_the_station_files_place(
+        store: Store, tmp_path) -> None:
+    """The station file's [calibrations.spectrometers] record and an uploaded certificate of
+    the same instrument share one slot, so the upload stands, as the rule says; under
+    different slots both reached the steps and the station file's sorted first."""
+    from spherelab.daemon.instruments import _load_calibrations
+    from spherelab.daemon.sequencer.records import resolve
+    from spherelab.protocols.compute import spectrometer_certificate
+
+    (tmp_path / "cert.json").write_text(json.dumps(
+        {"kind": "spectrometer_certificate", "responsivity_rel": [1.0], "from": "station"}))
+    station = _load_calibrations(tmp_path, {"spectrometers": {"spectroradiometer": "cert.json"}})
+    assert list(station) == ["spectrometer_certificate.spectroradiometer"]
+    uploaded = store.add_calibration(
+        "spectrometer_certificate", "spectro-2026",
+        payload=json.dumps({"responsivity_rel": [2.0], "from": "upload"}).encode(),
+        provenance={"source": "t"}, valid_from=T0 - DAY, valid_until=None,
+        summary={"instrument": "spectroradiometer"})
+    records, used, _ = resolve(store, station, T0)
+    spectro = {k: v for k, v in records.items() if "spectrometer" in k}
+    assert list(spectro) == ["spectrometer_certificate.spectroradiometer"], list(spectro)
+    assert spectrometer_certificate(records)["from"] == "upload"
+    assert used["spectrometer_certificate.spectroradiometer"]["id"] == uploaded["id"]
