@@ -44,7 +44,7 @@ from __future__ import annotations
 import json
 import math
 import tomllib
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, cast
@@ -70,11 +70,14 @@ __all__ = [
     "AuxiliaryDirectError",
     "AuxiliaryLamp",
     "CalibrationFileError",
+    "CellNoise",
     "CheckerboardCalibration",
     "Disc",
+    "FillCheck",
     "FisheyeDistribution",
     "FisheyeLut",
     "FisheyePipeline",
+    "IndirectLevelU",
     "NoIndirectRegionError",
     "PoseEstimate",
     "Rod",
@@ -87,8 +90,10 @@ __all__ = [
     "camera_from_file",
     "camera_from_record",
     "camera_to_record",
+    "cell_noise_from_halves",
     "closeness_score",
     "estimate_pose",
+    "fill_leave_out",
     "geometry_from_record",
     "geometry_to_record",
     "harmonic_fill",
@@ -1078,7 +1083,10 @@ class FisheyePipeline:
         g_s = self.lut.remap(image)
         return (g_s - self._dark_s) * self._w
 
-    def distribution(self, image: ArrayLike) -> FisheyeDistribution:
+    def _cells(self, image: ArrayLike) -> tuple[FloatArray, float, float, str, float,
+                                                NDArray[np.float32]]:
+        """(direct light per seen cell before the fill (0 elsewhere), c, β, how, the mean
+        total ratio over the usable wall, q at every sub-direction with β applied)."""
         q = self.ratio(image)
         c, beta, how = self._indirect_level(q.ravel()[self._indirect_idx])
         if beta != 0.0 and self._h is not None:
@@ -1094,6 +1102,50 @@ class FisheyePipeline:
                 "that the DUT is lit and the exposure is long enough")
         with np.errstate(invalid="ignore", divide="ignore"):
             cells = np.where(self._seen, sums / np.maximum(self._count, 1) - c, 0.0)
+        return cells, c, beta, how, mean_total, q
+
+    @property
+    def seen(self) -> BoolArray:
+        """(n_theta, n_phi) the cells that carry data (the others are filled)."""
+        return self._seen
+
+    def direct_cells(self, image: ArrayLike) -> FloatArray:
+        """The direct light q − c of every seen cell before the fill ((n_theta, n_phi), 0 on
+        the hidden cells), in units of the reference image."""
+        return self._cells(image)[0]
+
+    def indirect_level_u(self, image: ArrayLike, *, region_px: int = 16) -> IndirectLevelU:
+        """u(c)/c of the indirect level c from its spread between independent regions of the
+        shadowed wall: the level (q·(1 + β·h) with the fitted or declared β) is taken per
+        ``region_px`` × ``region_px`` tile of the image (disjoint pixels, so the regions'
+        noise is independent; halved tiles while fewer than eight are in view), and u(c) is
+        the standard error of their count-weighted mean. None when the shadows fall in one
+        tile only."""
+        _, c, _, _, _, q = self._cells(image)
+        idx = self._indirect_idx
+        x = self.lut.map_x.ravel()[idx].astype(np.float64)
+        y = self.lut.map_y.ravel()[idx].astype(np.float64)
+        values = q.ravel()[idx].astype(np.float64)
+        size = max(1, int(region_px))
+        while True:
+            tile = (y // size).astype(np.int64) * (self.lut.shape[1] // size + 1) + (
+                x // size).astype(np.int64)
+            labels, inverse, counts = np.unique(tile, return_inverse=True, return_counts=True)
+            if labels.size >= 8 or size <= 2:
+                break
+            size = max(2, size // 2)
+        k = labels.size
+        if k < 2:
+            return IndirectLevelU(None, k, size, c)
+        sums = np.bincount(inverse, weights=values, minlength=k)
+        level = sums / counts
+        n = counts.astype(np.float64)
+        mean = float(sums.sum() / n.sum())
+        var = float(np.sum(n**2 * (level - mean) ** 2) / n.sum() ** 2 * k / (k - 1))
+        return IndirectLevelU(math.sqrt(var) / c, k, size, c)
+
+    def distribution(self, image: ArrayLike) -> FisheyeDistribution:
+        cells, c, beta, how, mean_total, _ = self._cells(image)
         filled = _apply_fill(cells, self._solver)
         # noise can push a dim cell below 0; light cannot be negative
         filled = np.maximum(filled, 0.0)
@@ -1113,6 +1165,127 @@ def spatial_correction_from_distribution(dist: FisheyeDistribution, srdf: ArrayL
     (both maps on the distribution's grid)."""
     return spatial_correction(dist.theta_deg, dist.phi_deg, srdf, intensity_std,
                               dist.intensity_per_lm)  # (3.5)
+
+
+@dataclass(frozen=True)
+class IndirectLevelU:
+    """u of the indirect level c from the shadowed wall (see
+    :meth:`FisheyePipeline.indirect_level_u`)."""
+
+    u_rel: float | None  # u(c)/c; None when the shadows fall in one region
+    regions: int  # independent image regions the level was taken in
+    region_px: int  # their size (square tiles of the image, pixels)
+    level: float  # c
+
+
+@dataclass(frozen=True)
+class CellNoise:
+    """Per-cell noise of the recovered direct light from two independent half captures."""
+
+    u_rel: float  # the relative rms (see :func:`cell_noise_from_halves`)
+    cells: int  # seen cells compared
+
+
+@dataclass(frozen=True)
+class FillCheck:
+    """The hidden-cell fill tested by leaving seen cells out (:func:`fill_leave_out`)."""
+
+    u_rel: float  # rms relative error of the left-out cells
+    flux_error_rel: float  # the signed error of their summed (solid-angle weighted) light
+    cells: int  # cells left out
+    ring_cells: int  # the ring's width, in grid cells from the hidden region
+
+
+def _cell_weights(theta_deg: ArrayLike, shape: tuple[int, int]) -> FloatArray:
+    """The solid angle of every cell of a (n_theta, n_phi) grid up to a constant (sin θ; the
+    pole rows a quarter step's cap)."""
+    th = np.radians(np.asarray(theta_deg, float))
+    step = float(th[1] - th[0]) if th.size > 1 else 1.0
+    wt = np.maximum(np.sin(th), step / 4.0)
+    return np.broadcast_to(wt[:, None], shape).astype(float)
+
+
+def cell_noise_from_halves(cells_a: ArrayLike, cells_b: ArrayLike, seen: ArrayLike,
+                           theta_deg: ArrayLike) -> CellNoise:
+    """The per-cell noise of the full capture's direct light, relative, from the direct light
+    of two independent half captures a and b (each from its own half of the frames, of the
+    reference's frames and of the darks): the full capture is their mean, so its noise in a
+    cell is (a − b)/2 (independent halves of equal size) and its signal (a + b)/2. The
+    relative rms is taken as u(ks)'s propagation uses it, one relative u for every cell of a
+    solid-angle weighted sum: u² = Σ w²·((a − b)/2)² / Σ w²·((a + b)/2)² over the seen cells
+    (w the cells' solid angles)."""
+    a = np.asarray(cells_a, float)
+    b = np.asarray(cells_b, float)
+    if a.shape != b.shape:
+        raise ShapeMismatchError(f"half captures' cells have shapes {a.shape} and {b.shape}")
+    ok = np.asarray(seen, bool) & np.isfinite(a) & np.isfinite(b)
+    w2 = _cell_weights(theta_deg, a.shape) ** 2
+    signal = float(np.sum(w2[ok] * ((a[ok] + b[ok]) / 2.0) ** 2))
+    if not signal > 0:
+        raise ZeroDenominatorError("the half captures show no direct light on the seen cells")
+    noise = float(np.sum(w2[ok] * ((a[ok] - b[ok]) / 2.0) ** 2))
+    return CellNoise(math.sqrt(noise / signal), int(ok.sum()))
+
+
+def _grow(mask: BoolArray) -> Iterator[BoolArray]:
+    """``mask`` grown by one four-neighbour step at a time (φ periodic, across the poles as
+    :func:`harmonic_fill` joins cells): the masks after 1, 2, … steps."""
+    nbrs = _neighbours(*mask.shape)
+    cur = mask.copy()
+    while True:
+        nxt = cur.copy()
+        for ni, nj in nbrs:
+            nxt |= cur[ni, nj]
+        yield nxt
+        cur = nxt
+
+
+def fill_leave_out(cells: ArrayLike, seen: ArrayLike, theta_deg: ArrayLike, *,
+                   max_share: float = 0.5) -> FillCheck | None:
+    """The harmonic fill's error measured on the image itself: the seen cells in a ring around
+    the hidden ones, half as wide as the hidden region is deep (its deepest cell's steps to a
+    seen one; narrower if the ring would take more than ``max_share`` of the seen cells), are
+    left out and filled from the ring's outer edge the same way (:func:`harmonic_fill`, the
+    hidden cells hidden still), and compared with what was seen there. The cells left unseen
+    (ring and hidden together) are then 1.5× as deep as the hidden ones, which makes up for
+    the ring's cells lying nearer the seen ones: on smooth lobes hidden in a cap and a patch
+    the estimate was 1.2–3× the fill's true error (more where that error is ~0), as deep a
+    ring ~2.5–7×. ``u_rel`` is the rms relative error sqrt(Σ w·(fill − seen)² / Σ w·seen²)
+    over the ring (w the cells' solid angles; the seen cells' own noise adds to it);
+    ``flux_error_rel`` the error of the ring's summed light. ``cells`` (n_theta, n_phi), the
+    direct light; None when no cell is hidden."""
+    v = np.asarray(cells, float)
+    ok = np.asarray(seen, bool)
+    if v.shape != ok.shape:
+        raise ShapeMismatchError(f"cells {v.shape} and seen {ok.shape} differ in shape")
+    hidden = ~ok
+    if not hidden.any():
+        return None
+    if not ok.any():
+        raise GridCoverageError("no grid cell is seen by the camera; check the geometry")
+    # the hidden region's depth: steps from the seen cells until it is covered
+    depth = 0
+    for depth, grown in enumerate(_grow(ok), start=1):
+        if grown.all() or depth >= v.size:
+            break
+    growing = _grow(hidden)
+    width = -(-depth // 2)
+    rings = [next(growing) for _ in range(width)]
+    while width > 1 and (rings[width - 1] & ok).sum() > max_share * ok.sum():
+        width -= 1
+    ring = rings[width - 1] & ok
+    if not ring.any():
+        return None
+    filled = harmonic_fill(np.where(ok & ~ring, v, 0.0), ok & ~ring)
+    w = _cell_weights(theta_deg, v.shape)
+    err = filled[ring] - v[ring]
+    den = float(np.sum(w[ring] * v[ring] ** 2))
+    total = float(np.sum(w[ring] * v[ring]))
+    if not (den > 0 and total > 0):
+        raise ZeroDenominatorError("the cells around the hidden region show no direct light; "
+                                   "the fill cannot be tested")
+    return FillCheck(math.sqrt(float(np.sum(w[ring] * err ** 2)) / den),
+                     float(np.sum(w[ring] * err)) / total, int(ring.sum()), width)
 
 
 def closeness_score(theta_deg: ArrayLike, phi_deg: ArrayLike, intensity_a: ArrayLike,

@@ -530,3 +530,115 @@ def test_pose_in_the_port_from_the_occluders_edges():
     # a frame without the features says so, not a pose
     with pytest.raises(GridCoverageError, match="occluder"):
         fe.estimate_pose(start, fe.SphereGeometry(RS), img)
+
+
+# --- u(ks)'s fisheye inputs, evaluated from the images -----------------------------------------
+
+
+def _cells_w2():
+    return np.broadcast_to(np.maximum(np.sin(np.radians(TH)), math.radians(1) / 4)[:, None],
+                           (TH.size, PH.size - 1)) ** 2
+
+
+def test_cell_noise_from_halves_closed_form():
+    """Halves with a known relative noise r each: the full capture (their mean) has r/√2."""
+    rng = np.random.default_rng(3)
+    th, ph = np.meshgrid(TH, PH[:-1], indexing="ij")
+    signal = 1.0 + 0.5 * np.cos(np.radians(th)) ** 2 + 0.2 * np.sin(np.radians(ph))
+    r = 0.02
+    a = signal * (1 + r * rng.standard_normal(signal.shape))
+    b = signal * (1 + r * rng.standard_normal(signal.shape))
+    seen = np.ones(signal.shape, bool)
+    seen[:20] = False  # hidden cells carry no data: left out
+    a[:20] = 50.0
+    est = fe.cell_noise_from_halves(a, b, seen, TH)
+    assert est.cells == seen.sum()
+    assert est.u_rel == pytest.approx(r / math.sqrt(2), rel=0.03)
+    with pytest.raises(ShapeMismatchError):
+        fe.cell_noise_from_halves(a, b[:, :-1], seen, TH)
+
+
+def test_pipeline_cell_noise_and_indirect_level_u_against_injected_noise(lut):
+    """Known per-pixel Gaussian noise on the DUT and reference images: the half-capture
+    estimate of the per-cell noise is within 20 % of the full capture's true error (its cells
+    against the noise-free image's), and the indirect level's u from its spread between
+    image tiles within 35 % of the spread of c over repeated noise draws."""
+    cam = lut.camera
+    rng = np.random.default_rng(11)
+
+    def intensity(t, p):
+        return 1.0 + 0.5 * np.cos(np.radians(t)) ** 2
+
+    def rho(t, p):
+        return 0.97 + 0.0 * t
+
+    e_ind = 30.0
+    dut0 = _render(cam, GEOM, intensity, rho, 1.0, e_ind)
+    ref0 = _render(cam, GEOM, lambda t, p: 0 * t, rho, 1.0, 20.0)
+    zero = np.zeros((SIZE, SIZE))
+    flat = np.ones((SIZE, SIZE))
+    sigma_d = 0.004 * float(dut0.max())
+    sigma_r = 0.002 * float(ref0.max())
+
+    def noisy(img, sigma):
+        return img + sigma * rng.standard_normal(img.shape)
+
+    d_a, d_b = noisy(dut0, sigma_d), noisy(dut0, sigma_d)
+    r_a, r_b = noisy(ref0, sigma_r), noisy(ref0, sigma_r)
+    halves = []
+    for d, r in ((d_a, r_a), (d_b, r_b)):
+        p = fe.FisheyePipeline(lut, dark=zero, flat=flat, reference=r, reference_dark=zero)
+        halves.append((p.direct_cells(d), p.seen))
+    full = fe.FisheyePipeline(lut, dark=zero, flat=flat, reference=(r_a + r_b) / 2,
+                              reference_dark=zero)
+    clean = fe.FisheyePipeline(lut, dark=zero, flat=flat, reference=ref0, reference_dark=zero)
+    seen = full.seen & clean.seen & halves[0][1] & halves[1][1]
+    est = fe.cell_noise_from_halves(halves[0][0], halves[1][0], seen, TH)
+    err = full.direct_cells((d_a + d_b) / 2) - clean.direct_cells(dut0)
+    signal = clean.direct_cells(dut0)
+    w2 = _cells_w2()
+    truth = math.sqrt(np.sum(w2[seen] * err[seen] ** 2) / np.sum(w2[seen] * signal[seen] ** 2))
+    assert truth > 1e-3  # the injected noise shows
+    assert est.u_rel == pytest.approx(truth, rel=0.2)
+
+    # the indirect level: its tile spread against repeated draws of the noise
+    levels, estimates = [], []
+    for _ in range(24):
+        pipe = fe.FisheyePipeline(lut, dark=zero, flat=flat, reference=ref0,
+                                  reference_dark=zero)
+        img = noisy(dut0, 4 * sigma_d)
+        u = pipe.indirect_level_u(img)
+        assert u.regions >= 8
+        estimates.append(u.u_rel)
+        levels.append(pipe.distribution(img).indirect_ratio)
+    spread = float(np.std(levels, ddof=1) / np.mean(levels))
+    assert spread > 0
+    assert float(np.sqrt(np.mean(np.square(estimates)))) == pytest.approx(spread, rel=0.35)
+    # noise-free: the level is the same in every tile
+    assert clean.indirect_level_u(dut0).u_rel < 1e-5
+
+
+def test_fill_leave_out_is_exact_for_a_constant_and_matches_the_fill_error():
+    """A constant fills exactly (leave-out error 0); for a smooth lobe hidden in a known cap
+    and patch, the leave-out estimate is of the order of the fill's true error there."""
+    th, ph = np.meshgrid(TH, PH[:-1], indexing="ij")
+    seen = np.ones(th.shape, bool)
+    seen[th < 18] = False  # a cap at the top (the holder's)
+    seen[(np.abs(th - 90) < 9) & (np.abs(ph - 180) < 9)] = False  # the camera's port
+    const = np.full(th.shape, 2.0)
+    check = fe.fill_leave_out(np.where(seen, const, 0.0), seen, TH)
+    assert check is not None and check.u_rel < 1e-9 and check.cells > 0
+    d = direction_to_world(th, ph)
+    axis = direction_to_world(20.0, 60.0)
+    lobe = 1.0 + 1.5 * np.maximum(d @ axis, 0.0) ** 3 + 0.3 * d[..., 0]
+    check = fe.fill_leave_out(np.where(seen, lobe, 0.0), seen, TH)
+    assert check is not None
+    assert check.ring_cells == 9  # half as deep as the hidden cap
+    filled = fe.harmonic_fill(np.where(seen, lobe, 0.0), seen)
+    w = np.sin(np.radians(th)) + 1e-3
+    hidden = ~seen
+    true = math.sqrt(np.sum(w[hidden] * (filled[hidden] - lobe[hidden]) ** 2)
+                     / np.sum(w[hidden] * lobe[hidden] ** 2))
+    assert true > 1e-3
+    assert true / 2 < check.u_rel < 2 * true
+    assert fe.fill_leave_out(lobe, np.ones(th.shape, bool), TH) is None
