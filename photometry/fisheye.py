@@ -1041,7 +1041,7 @@ class FisheyePipeline:
         self._indirect_idx = np.flatnonzero(indirect)
         self._n_usable = int(usable.sum())
         self._cells_wh = (n_p, n_t)
-        seen = lut.seen & (self._count > 0)
+        seen: BoolArray = lut.seen & (self._count > 0)
         self._seen = seen
         self._solver = lut.solver if np.array_equal(seen, lut.seen) else _harmonic_solver(seen)
         # the flat field cancels in the ratio; it is kept as the check that F covers the data
