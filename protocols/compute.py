@@ -391,15 +391,32 @@ def ks_component(fac: Mapping[str, Any], records: Mapping[str, dict[str, Any]], 
                             "propagated on an isotropic stand-in")
             i_dut = np.ones_like(k_map)
         share = float(fe.get("direct_share", 0.05)) or 0.05
-        eps = float(fe.get("indirect_u_rel", DEFAULT_INDIRECT_U_REL))
+        evaluated, defaulted = [], []
+
+        def fisheye_input(key: str, default: float, what: str) -> float:
+            if fe.get(key) is not None:
+                evaluated.append(what)
+                return float(fe[key])
+            defaulted.append(what)
+            warnings.append(f"fisheye {what}: the run stored no {key} (a journal from before "
+                            f"the fisheye step evaluated it); {default} assumed (a documented "
+                            "default)")
+            return default
+
+        eps = fisheye_input("indirect_u_rel", DEFAULT_INDIRECT_U_REL, "indirect level")
         kw["u_indirect_rel"] = eps * (1 - share) / share  # as a fraction of the mean direct
-        kw["u_dut_rel"] = float(fe.get("cell_noise_rel", DEFAULT_CELL_NOISE_REL))
-        kw["u_fill_rel"] = DEFAULT_FILL_U_REL
+        kw["u_dut_rel"] = fisheye_input("cell_noise_rel", DEFAULT_CELL_NOISE_REL, "cell noise")
+        kw["u_fill_rel"] = fisheye_input("fill_u_rel", DEFAULT_FILL_U_REL, "hidden-cell fill")
         kw["u_direction_deg"] = intrinsics_pointing_deg(records.get("camera_intrinsics"),
                                                         warnings)
-        assumptions: tuple[str, ...] = (
-            "fisheye cell noise, indirect level and fill: documented defaults unless the run "
-            "stored them",)
+        notes = []
+        if evaluated:
+            notes.append(f"fisheye {', '.join(evaluated)}: evaluated by the fisheye step from "
+                         "the run's own images")
+        if defaulted:
+            notes.append(f"fisheye {', '.join(defaulted)}: documented defaults (the run "
+                         "stored none)")
+        assumptions: tuple[str, ...] = tuple(notes)
     else:
         dist = inputs["distribution"]
         i_dut = intensity_on_grid(dist, inputs["theta_deg"], inputs["phi_deg"])

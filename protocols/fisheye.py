@@ -39,14 +39,40 @@ class FisheyeStepError(RuntimeError):
 
 @dataclass(frozen=True)
 class Capture:
-    """A dark-corrected-ready capture: the N-frame average and its dark at the same exposure."""
+    """A dark-corrected-ready capture: the N-frame average and its dark at the same exposure.
+    ``halves`` (when N ≥ 2 and the dark's N ≥ 2): the image and dark averaged over each half of
+    their frames apart, ((image_a, dark_a), (image_b, dark_b)) — two independent captures whose
+    difference shows the noise of the whole (the image is their frame-weighted mean)."""
 
     image: AveragedFrame
     dark: AveragedFrame
+    halves: tuple[tuple[AveragedFrame, AveragedFrame],
+                  tuple[AveragedFrame, AveragedFrame]] | None = None
 
     @property
     def exposure_us(self) -> float:
         return self.image.exposure_us
+
+
+def _halves(acquire: Callable[[int], AveragedFrame], n: int
+            ) -> tuple[AveragedFrame, tuple[AveragedFrame, AveragedFrame] | None]:
+    """``n`` frames as two half averages and their frame-weighted mean (the same N-frame
+    average the camera gives); one average and None when n < 2."""
+    if n < 2:
+        return acquire(n), None
+    a = acquire(n // 2)
+    b = acquire(n - n // 2)
+    na, nb = len(a.metas), len(b.metas)
+    return AveragedFrame((a.data * na + b.data * nb) / (na + nb), a.metas + b.metas), (a, b)
+
+
+def _dark_halves(camera: Camera, n: int
+                 ) -> tuple[AveragedFrame, tuple[AveragedFrame, AveragedFrame] | None]:
+    camera.set_shutter(True)
+    try:
+        return _halves(camera.acquire_average, n)
+    finally:
+        camera.set_shutter(False)
 
 
 def auto_exposure(camera: Camera, *, target_fill: float = 0.7, start_us: float | None = None,
@@ -74,16 +100,21 @@ def capture(camera: Camera, *, n_frames: int = 16, n_dark: int = 8,
             exposure_us: float | None = None, target_fill: float = 0.7,
             percentile: float = 99.9) -> Capture:
     """Auto-expose (unless ``exposure_us``; the ``percentile`` pixel at ``target_fill``),
-    average ``n_frames``, then the dark at the same exposure with the shutter closed."""
+    average ``n_frames``, then the dark at the same exposure with the shutter closed (each
+    as two half averages, kept in :attr:`Capture.halves`)."""
     if exposure_us is None:
         auto_exposure(camera, target_fill=target_fill, percentile=percentile)
     else:
         camera.set_exposure_us(exposure_us)
-    image = camera.acquire_average(n_frames)
+    # in two halves (the same frames): their difference is the capture's own noise
+    image, image_halves = _halves(camera.acquire_average, n_frames)
     if float(np.max(image.data)) >= 0.98 * camera.full_scale_adu():
         raise FisheyeStepError("the image saturates; lower the exposure or use an HDR bracket")
-    dark = camera.dark_frame(n_dark)
-    return Capture(image, dark)
+    dark, dark_halves = _dark_halves(camera, n_dark)
+    halves = None
+    if image_halves is not None and dark_halves is not None:
+        halves = ((image_halves[0], dark_halves[0]), (image_halves[1], dark_halves[1]))
+    return Capture(image, dark, halves)
 
 
 def reference_image(camera: Camera, **kw: Any) -> Capture:
@@ -154,6 +185,52 @@ def distribution_and_ks(lut: fe.FisheyeLut, flat: np.ndarray, reference: Capture
     dist = pipe.distribution(dut.image.data)
     ks = fe.spatial_correction_from_distribution(dist, srdf, intensity_std)
     return FisheyeResult(ks, dist, dut.exposure_us, reference.exposure_us)
+
+
+def evaluated_u_inputs(lut: fe.FisheyeLut, flat: np.ndarray, reference: Capture, dut: Capture
+                       ) -> dict[str, Any]:
+    """The fisheye inputs of u(ks), evaluated from this capture's own data: ``indirect_u_rel``
+    (u of the subtracted indirect level relative to it, from its spread between independent
+    regions of the shadowed wall), ``cell_noise_rel`` (the recovered direct light's per-cell
+    noise, relative rms, from the two half captures of the DUT and the reference image) and
+    ``fill_u_rel`` (the hidden-cell fill's rms relative error on a ring of seen cells left out
+    and filled the same way), each with its ``method`` under ``u_methods``. An input the data
+    cannot give (shadows in one region only, no halves kept, no hidden cell) is left out, so
+    the budget falls back to its documented default and says so."""
+    pipe = fe.FisheyePipeline(lut, dark=dut.dark.data, flat=flat,
+                              reference=reference.image.data,
+                              reference_dark=reference.dark.data)
+    out: dict[str, Any] = {}
+    methods: dict[str, str] = {}
+    level = pipe.indirect_level_u(dut.image.data)
+    if level.u_rel is not None:
+        out["indirect_u_rel"] = float(level.u_rel)
+        methods["indirect_u_rel"] = (
+            f"standard error of the indirect level between {level.regions} independent "
+            f"{level.region_px}-px image tiles of the shadowed wall, relative to the level")
+    if dut.halves is not None and reference.halves is not None:
+        cells = []
+        for (img, dark), (ref, ref_dark) in zip(dut.halves, reference.halves, strict=True):
+            half = fe.FisheyePipeline(lut, dark=dark.data, flat=flat, reference=ref.data,
+                                      reference_dark=ref_dark.data)
+            cells.append((half.direct_cells(img.data), half.seen))
+        seen = pipe.seen & cells[0][1] & cells[1][1]
+        noise = fe.cell_noise_from_halves(cells[0][0], cells[1][0], seen, lut.theta_deg)
+        out["cell_noise_rel"] = float(noise.u_rel)
+        methods["cell_noise_rel"] = (
+            f"half-capture difference: the DUT and reference images (and darks) averaged over "
+            f"each half of their frames apart, (a − b)/2 per cell over {noise.cells} seen cells, "
+            "solid-angle weighted relative rms")
+    check = fe.fill_leave_out(pipe.direct_cells(dut.image.data), pipe.seen, lut.theta_deg)
+    if check is not None:
+        out["fill_u_rel"] = float(check.u_rel)
+        out["fill_leave_out_flux_rel"] = float(check.flux_error_rel)
+        methods["fill_u_rel"] = (
+            f"leave-out: {check.cells} seen cells in a {check.ring_cells}-cell ring around the "
+            "hidden ones filled harmonically as they are, rms relative error against what was "
+            "seen (solid-angle weighted)")
+    out["u_methods"] = methods
+    return out
 
 
 def lut_for(camera_model: FisheyeCamera, geometry: fe.SphereGeometry, camera: Camera,
@@ -254,6 +331,8 @@ def fisheye_capture(ctx: StepContext, dut: str | None, kind: str, n_frames: int,
                              "exposure_dut_us": float(result.exposure_dut_us),
                              # for u(ks): the recovered distribution and which cells were filled
                              "distribution": compute.coarse_distribution(result.distribution)}
+    # u(ks)'s fisheye inputs, from this capture's own images
+    entry.update(evaluated_u_inputs(lut, flat, ref, img))
     if absolute:
         k_ext = compute.srdf_at(theta, phi, k_map, float(ctx.parameters["first_hit_theta_deg"]),
                                 float(ctx.parameters["first_hit_phi_deg"]))
@@ -275,12 +354,19 @@ def fisheye_capture(ctx: StepContext, dut: str | None, kind: str, n_frames: int,
 
 
 def _capture_bytes(cap: Any) -> bytes:
-    """A fisheye capture (averaged image + dark + their metadata) as one .npz blob."""
+    """A fisheye capture (averaged image + dark + their metadata, and its half averages when
+    it kept them) as one .npz blob."""
+    frames = {"image": cap.image, "dark": cap.dark}
+    if cap.halves is not None:
+        for tag, (img, dark) in zip("ab", cap.halves, strict=True):
+            frames[f"image_{tag}"] = img
+            frames[f"dark_{tag}"] = dark
+    arrays: dict[str, Any] = {}
+    for key, frame in frames.items():
+        arrays[key] = frame.data
+        arrays[f"{key}_metas"] = json.dumps([dataclasses.asdict(m) for m in frame.metas])
     buf = io.BytesIO()
-    np.savez_compressed(
-        buf, image=cap.image.data, dark=cap.dark.data,
-        image_metas=json.dumps([dataclasses.asdict(m) for m in cap.image.metas]),
-        dark_metas=json.dumps([dataclasses.asdict(m) for m in cap.dark.metas]))
+    np.savez_compressed(buf, **arrays)
     return buf.getvalue()
 
 
@@ -299,4 +385,7 @@ def _capture_from_bytes(data: bytes) -> Any:
             metas = tuple(FrameMeta(**m) for m in json.loads(str(z[f"{key}_metas"])))
             return AveragedFrame(np.array(z[key]), metas)
 
-        return Capture(frame("image"), frame("dark"))
+        halves = None
+        if "image_a" in z.files:
+            halves = ((frame("image_a"), frame("dark_a")), (frame("image_b"), frame("dark_b")))
+        return Capture(frame("image"), frame("dark"), halves)

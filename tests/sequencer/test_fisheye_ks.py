@@ -4,6 +4,7 @@ simulated camera served on 127.0.0.1, opened through the camera interface by the
 
 from __future__ import annotations
 
+import io
 from typing import Any
 
 import numpy as np
@@ -13,6 +14,7 @@ from labkit import Lab
 from spherelab.daemon.sequencer import wait_for
 from spherelab.photometry import camera as camera_model
 from spherelab.photometry import fisheye as fe
+from spherelab.protocols import compute
 from spherelab.simulators.truth import truth as lab_truth
 
 
@@ -71,8 +73,41 @@ def test_dut_protocol_uses_the_fisheye_ks(tmp_path, dut):
         assert used["photometer_s_rel"]["label"] == "certificate"
         notes = [x["quantity"] for x in lab.store.readings(rid, limit=10000)]
         assert "fisheye.reference" in notes and "fisheye.ks" in notes
+        assert_u_inputs_evaluated(lab, rid, dut, r)
     finally:
         lab.close()
+
+
+def assert_u_inputs_evaluated(lab: Lab, rid: str, dut: str, r: dict[str, Any]) -> None:
+    """The fisheye step stored u(ks)'s fisheye inputs evaluated from its own capture (each
+    with its method, none a documented default), and the result's u(ks) is the one those
+    stored values give."""
+    state = lab.store.readings(rid, kind="note", quantity="checkpoint",
+                               limit=10000)[-1]["extra"]["state"]
+    entry = state["duts"][dut]["fisheye"]
+    defaults = {"indirect_u_rel": compute.DEFAULT_INDIRECT_U_REL,
+                "cell_noise_rel": compute.DEFAULT_CELL_NOISE_REL,
+                "fill_u_rel": compute.DEFAULT_FILL_U_REL}
+    print("evaluated: " + ", ".join(f"{k} {entry.get(k)!r}" for k in defaults))
+    for key, default in defaults.items():
+        value = entry.get(key)
+        assert isinstance(value, float) and 0 < value < 1 and value != default, (key, value)
+        assert entry["u_methods"][key], key
+    assert not any("documented default" in w and "fisheye" in w
+                   for w in r["uncertainty"]["warnings"])
+    # the reference capture kept its two halves for the noise estimate (a resumed run has it)
+    sha = state["fisheye_reference"][dut]
+    with np.load(io.BytesIO(lab.store.files.get(sha))) as z:
+        assert {"image_a", "image_b", "dark_a", "dark_b"} <= set(z.files)
+    records = lab.rig.station.calibrations
+    fac = compute.factors(state, records, dut, "std_1")
+    warnings: list[str] = []
+    fu = compute.ks_component(fac, records, dut, np.asarray(records["srdf"]["srdf"], float),
+                              warnings, cert_name="standard_lamp.std_1")
+    ks_u = next(c for c in r["uncertainty"]["components"] if c["name"] == "ks")
+    assert fu.u_relative == pytest.approx(ks_u["u_relative"], rel=1e-9)
+    assert fu.assumptions == ("fisheye indirect level, cell noise, hidden-cell fill: evaluated "
+                              "by the fisheye step from the run's own images",)
 
 
 def test_without_camera_records_the_fisheye_step_fails_naming_them(tmp_path):
