@@ -1114,35 +1114,127 @@ class FisheyePipeline:
         the hidden cells), in units of the reference image."""
         return self._cells(image)[0]
 
-    def indirect_level_u(self, image: ArrayLike, *, region_px: int = 16) -> IndirectLevelU:
-        """u(c)/c of the indirect level c from its spread between independent regions of the
-        shadowed wall: the level (q·(1 + β·h) with the fitted or declared β) is taken per
-        ``region_px`` × ``region_px`` tile of the image (disjoint pixels, so the regions'
-        noise is independent; halved tiles while fewer than eight are in view), and u(c) is
-        the standard error of their count-weighted mean. None when the shadows fall in one
-        tile only."""
-        _, c, _, _, _, q = self._cells(image)
+    def indirect_level_u(self, image: ArrayLike, *,
+                         halves: Sequence[tuple[FisheyePipeline, ArrayLike]] = (),
+                         region_px: int = 16) -> IndirectLevelU:
+        """u of the subtracted indirect level, relative to it, from its spread between
+        independent regions of the shadowed wall: ``region_px`` × ``region_px`` tiles of the
+        image (disjoint pixels, so their noise is independent; halved while fewer than eight
+        are in view). A tile's level scatters by its noise and by how the level truly varies
+        over the wall (where the DUT's inter-reflected light is not the reference's in shape);
+        ``halves`` (two (pipeline, image) pairs of independent half captures, each pipeline
+        with its own half of the reference) give each tile's noise, ((a − b)/2)², and the
+        variance between the tiles beyond it is that of the level, τ² (without halves all of
+        the scatter is taken as τ²). The level is the count-weighted mean the pipeline takes,
+        so u² = Σ n_t²·(τ² + σ_t²)/(Σ n_t)²: a few large tiles do not average τ away.
+
+        With β fitted (the auxiliary lamp's direct light), the line 1/q = 1/c + (β/c)·h is
+        taken through the tiles' means the same way (τ² from the scatter about the unweighted
+        line), and u is the error it leaves in the direct light, averaged over the usable wall
+        (δ(q·(1 + β·h) − c) = q·h·δβ − δc), relative to c. None when the shadows fall in too
+        few tiles (one; two for a fit)."""
+        q_raw = self.ratio(image)
+        _, c, beta, how, _, _ = self._cells(image)
         idx = self._indirect_idx
         x = self.lut.map_x.ravel()[idx].astype(np.float64)
         y = self.lut.map_y.ravel()[idx].astype(np.float64)
-        values = q.ravel()[idx].astype(np.float64)
         size = max(1, int(region_px))
         while True:
             tile = (y // size).astype(np.int64) * (self.lut.shape[1] // size + 1) + (
                 x // size).astype(np.int64)
-            labels, inverse, counts = np.unique(tile, return_inverse=True, return_counts=True)
+            labels, inverse, _ = np.unique(tile, return_inverse=True, return_counts=True)
             if labels.size >= 8 or size <= 2:
                 break
             size = max(2, size // 2)
         k = labels.size
-        if k < 2:
+        fit = how == "fit" and self._h_ind is not None
+        h_ind = (np.zeros(idx.size) if self._h_ind is None
+                 else self._h_ind.astype(np.float64))
+
+        def sub_values(q_all: NDArray[np.float32]) -> tuple[FloatArray, BoolArray]:
+            q_i = q_all.ravel()[idx].astype(np.float64)
+            pos = q_i > 0
+            if fit:
+                return np.where(pos, 1.0 / np.where(pos, q_i, 1.0), 0.0), pos
+            return np.where(pos, q_i * (1.0 + beta * h_ind), 0.0), pos
+
+        vals, pos = sub_values(q_raw)
+        diff = np.zeros(idx.size)
+        if len(halves) == 2:
+            (pa, ia), (pb, ib) = halves
+            va, ok_a = sub_values(pa.ratio(ia))
+            vb, ok_b = sub_values(pb.ratio(ib))
+            pos &= ok_a & ok_b
+            diff = np.where(pos, (va - vb) / 2.0, 0.0)  # the full capture's noise
+        px = np.rint(x).astype(np.int64) + self.lut.shape[1] * np.rint(y).astype(np.int64)
+
+        def pixels_of(group: NDArray[np.int64], m: int) -> FloatArray:
+            pairs = np.unique(np.stack((group[pos], px[pos])), axis=1)
+            return np.bincount(pairs[0], minlength=m).astype(np.float64)
+
+        # the noise of a region's mean falls as 1/(pixels it reads) (its sub-directions on
+        # one pixel move together); σ² per pixel pooled over blocks of half a tile, from the
+        # half captures' difference: many more blocks than tiles, so it is known well
+        sigma2 = 0.0
+        if len(halves) == 2 and pos.any():
+            half = max(1, size // 2)
+            block = (y // half).astype(np.int64) * (self.lut.shape[1] // half + 1) + (
+                x // half).astype(np.int64)
+            _, b_inv = np.unique(block, return_inverse=True)
+            m_b = int(b_inv.max()) + 1
+            n_b = np.bincount(b_inv, weights=pos.astype(np.float64), minlength=m_b)
+            d_b = np.bincount(b_inv, weights=diff, minlength=m_b)
+            ok = n_b > 0
+            sigma2 = float(np.mean((d_b[ok] / n_b[ok]) ** 2 * pixels_of(b_inv, m_b)[ok]))
+        n_all = np.bincount(inverse, weights=pos.astype(np.float64), minlength=k)
+        use = n_all > 0
+        level = np.bincount(inverse, weights=np.where(pos, vals, 0.0), minlength=k)[use] / (
+            n_all[use])
+        n = n_all[use]
+        var_t = sigma2 / pixels_of(inverse, k)[use]
+        k = int(level.size)
+        if k < (3 if fit else 2):
             return IndirectLevelU(None, k, size, c)
-        sums = np.bincount(inverse, weights=values, minlength=k)
-        level = sums / counts
-        n = counts.astype(np.float64)
-        mean = float(sums.sum() / n.sum())
-        var = float(np.sum(n**2 * (level - mean) ** 2) / n.sum() ** 2 * k / (k - 1))
-        return IndirectLevelU(math.sqrt(var) / c, k, size, c)
+        # τ²: the variance between the tiles beyond their noise (DerSimonian–Laird with
+        # those weights); without halves all of the scatter is taken as τ²
+        if not fit:
+            if sigma2 > 0:
+                wt = 1.0 / var_t
+                mean_w = float(np.sum(wt * level) / wt.sum())
+                q_stat = float(np.sum(wt * (level - mean_w) ** 2))
+                tau2 = max((q_stat - (k - 1)) / float(wt.sum() - np.sum(wt**2) / wt.sum()),
+                           0.0)
+            else:
+                tau2 = float(np.var(level, ddof=1))
+            var = float(np.sum(n**2 * (tau2 + var_t)) / n.sum() ** 2)
+            noise = float(np.sum(n**2 * var_t) / n.sum() ** 2)
+            return IndirectLevelU(math.sqrt(var) / c, k, size, c, math.sqrt(noise) / c)
+        h_t = np.bincount(inverse, weights=np.where(pos, h_ind, 0.0),
+                          minlength=labels.size)[use] / n
+        a = np.stack((np.ones(k), h_t), axis=1)
+        if sigma2 > 0:
+            wt = 1.0 / var_t
+            bw = np.linalg.solve(a.T @ (a * wt[:, None]), (a * wt[:, None]).T)
+            resid = level - a @ (bw @ level)
+            q_stat = float(np.sum(wt * resid**2))
+            # E[Q] = (k − 2) + τ²·tr(W − W A (AᵀWA)⁻¹ AᵀW)
+            hat = a @ bw
+            trace = float(wt.sum() - np.sum(wt * np.diag(hat)))
+            tau2 = max((q_stat - (k - 2)) / trace, 0.0) if trace > 0 else 0.0
+        else:
+            (a0, s0), *_ = np.linalg.lstsq(a, level, rcond=None)
+            tau2 = float(np.sum((level - a @ np.array([a0, s0])) ** 2) / (k - 2))
+        # the count-weighted line and its covariance under the tiles' variances (sandwich)
+        b = np.linalg.solve(a.T @ (a * n[:, None]), (a * n[:, None]).T)
+        inv_c, slope = (b @ level).tolist()
+        cov = (b * (tau2 + var_t)[None, :]) @ b.T
+        cov_noise = (b * var_t[None, :]) @ b.T
+        assert self._h is not None
+        # the usable wall's mean q·h over c: how far a δβ lifts the direct light
+        m = float((q_raw * self._h * self._usable_f).sum() / self._n_usable) / c
+        grad = np.array([(1.0 - m * slope / inv_c) / inv_c, m / inv_c])
+        return IndirectLevelU(math.sqrt(max(float(grad @ cov @ grad), 0.0)), k, size, c,
+                              math.sqrt(max(float(grad @ cov_noise @ grad), 0.0)))
 
     def distribution(self, image: ArrayLike) -> FisheyeDistribution:
         cells, c, beta, how, mean_total, _ = self._cells(image)
@@ -1176,6 +1268,7 @@ class IndirectLevelU:
     regions: int  # independent image regions the level was taken in
     region_px: int  # their size (square tiles of the image, pixels)
     level: float  # c
+    noise_rel: float | None = None  # the part from the tiles' noise alone (τ² = 0)
 
 
 @dataclass(frozen=True)

@@ -202,18 +202,25 @@ def evaluated_u_inputs(lut: fe.FisheyeLut, flat: np.ndarray, reference: Capture,
                               reference_dark=reference.dark.data)
     out: dict[str, Any] = {}
     methods: dict[str, str] = {}
-    level = pipe.indirect_level_u(dut.image.data)
+    halves: list[tuple[fe.FisheyePipeline, np.ndarray]] = []
+    if dut.halves is not None and reference.halves is not None:
+        for (img, dark), (ref, ref_dark) in zip(dut.halves, reference.halves, strict=True):
+            halves.append((fe.FisheyePipeline(lut, dark=dark.data, flat=flat,
+                                              reference=ref.data,
+                                              reference_dark=ref_dark.data), img.data))
+    level = pipe.indirect_level_u(dut.image.data, halves=halves)
     if level.u_rel is not None:
         out["indirect_u_rel"] = float(level.u_rel)
+        noise_from = ("each tile's noise from the half captures, the rest of the scatter as "
+                      "the level's own variation over the wall" if halves else
+                      "no half captures kept: all of the scatter taken as the level's own")
         methods["indirect_u_rel"] = (
-            f"standard error of the indirect level between {level.regions} independent "
-            f"{level.region_px}-px image tiles of the shadowed wall, relative to the level")
-    if dut.halves is not None and reference.halves is not None:
-        cells = []
-        for (img, dark), (ref, ref_dark) in zip(dut.halves, reference.halves, strict=True):
-            half = fe.FisheyePipeline(lut, dark=dark.data, flat=flat, reference=ref.data,
-                                      reference_dark=ref_dark.data)
-            cells.append((half.direct_cells(img.data), half.seen))
+            f"the indirect level's spread between {level.regions} independent "
+            f"{level.region_px}-px image tiles of the shadowed wall ({noise_from}), "
+            "propagated to the count-weighted level (and β's fit) the pipeline subtracts, "
+            "relative to it")
+    if halves:
+        cells = [(p.direct_cells(img), p.seen) for p, img in halves]
         seen = pipe.seen & cells[0][1] & cells[1][1]
         noise = fe.cell_noise_from_halves(cells[0][0], cells[1][0], seen, lut.theta_deg)
         out["cell_noise_rel"] = float(noise.u_rel)

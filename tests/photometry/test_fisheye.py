@@ -601,21 +601,55 @@ def test_pipeline_cell_noise_and_indirect_level_u_against_injected_noise(lut):
     assert truth > 1e-3  # the injected noise shows
     assert est.u_rel == pytest.approx(truth, rel=0.2)
 
-    # the indirect level: its tile spread against repeated draws of the noise
-    levels, estimates = [], []
-    for _ in range(24):
-        pipe = fe.FisheyePipeline(lut, dark=zero, flat=flat, reference=ref0,
-                                  reference_dark=zero)
-        img = noisy(dut0, 4 * sigma_d)
-        u = pipe.indirect_level_u(img)
+    # the indirect level: its tile spread, each tile's noise from the halves, against
+    # repeated draws of the noise (no variation of the level over the wall: τ ≈ 0)
+    pipe = clean
+    levels, noise, estimates, blind = [], [], [], []
+    for _ in range(60):
+        img_a, img_b = noisy(dut0, 6 * sigma_d), noisy(dut0, 6 * sigma_d)
+        img = (img_a + img_b) / 2
+        u = pipe.indirect_level_u(img, halves=((pipe, img_a), (pipe, img_b)))
         assert u.regions >= 8
+        noise.append(u.noise_rel)
         estimates.append(u.u_rel)
+        blind.append(pipe.indirect_level_u(img).u_rel)  # no halves: all scatter is τ
         levels.append(pipe.distribution(img).indirect_ratio)
     spread = float(np.std(levels, ddof=1) / np.mean(levels))
     assert spread > 0
-    assert float(np.sqrt(np.mean(np.square(estimates)))) == pytest.approx(spread, rel=0.35)
+    # the noise part is the level's spread over the draws; τ² estimated from a dozen tiles
+    # adds its own uncertainty (never below the noise part, not far above it without a τ)
+    assert float(np.sqrt(np.mean(np.square(noise)))) == pytest.approx(spread, rel=0.35)
+    assert all(t >= nz for t, nz in zip(estimates, noise, strict=True))
+    assert spread < float(np.sqrt(np.mean(np.square(estimates)))) < 2 * spread
+    assert np.mean(blind) > 1.5 * np.mean(noise)  # conservative without the noise split
     # noise-free: the level is the same in every tile
     assert clean.indirect_level_u(dut0).u_rel < 1e-5
+
+
+def test_indirect_level_u_takes_the_level_s_variation_over_the_wall():
+    """The level differs between shadowed regions (the DUT's inter-reflected light not the
+    reference's in shape): noise-free, u is that variation over the tiles, carried to the
+    count-weighted level (a closed form of the tiles' levels)."""
+    cam = _camera()
+    lut = fe.build_lut(cam, GEOM, (SIZE, SIZE), TH, PH, supersample=2)
+    zero = np.zeros((SIZE, SIZE))
+    flat = np.ones((SIZE, SIZE))
+    ref0 = _render(cam, GEOM, lambda t, p: 0 * t, lambda t, p: 0.97 + 0 * t, 1.0, 20.0)
+    pix = pixel_grid(SIZE, SIZE)
+    ripple = 1.0 + 0.01 * np.cos(np.radians(3 * np.nan_to_num(cam.pixel_directions(pix)[1])))
+    dut0 = _render(cam, GEOM, lambda t, p: 1.0 + 0 * t, lambda t, p: 0.97 + 0 * t, 1.0,
+                   30.0) * ripple
+    pipe = fe.FisheyePipeline(lut, dark=zero, flat=flat, reference=ref0, reference_dark=zero)
+    u = pipe.indirect_level_u(dut0, halves=((pipe, dut0), (pipe, dut0)))
+    q = pipe.ratio(dut0).ravel()[pipe._indirect_idx].astype(float)
+    x = lut.map_x.ravel()[pipe._indirect_idx] // u.region_px
+    y = lut.map_y.ravel()[pipe._indirect_idx] // u.region_px
+    _, inv, n = np.unique(y * 10_000 + x, return_inverse=True, return_counts=True)
+    level = np.bincount(inv, weights=q) / n
+    tau2 = np.var(level, ddof=1)
+    assert tau2 > 0
+    expected = math.sqrt(tau2 * np.sum(n.astype(float) ** 2)) / n.sum() / u.level
+    assert u.u_rel == pytest.approx(expected, rel=1e-6)
 
 
 def test_fill_leave_out_is_exact_for_a_constant_and_matches_the_fill_error():
@@ -642,3 +676,53 @@ def test_fill_leave_out_is_exact_for_a_constant_and_matches_the_fill_error():
     assert true > 1e-3
     assert true / 2 < check.u_rel < 2 * true
     assert fe.fill_leave_out(lobe, np.ones(th.shape, bool), TH) is None
+
+
+def test_indirect_level_u_with_a_fitted_auxiliary_lamp_against_repeated_draws():
+    """The auxiliary lamp's direct light in the reference (β fitted with c from the shadows):
+    u of the level the direct light is left with (δc and β's δ over the wall) from the fit
+    through the image tiles, within 35 % of its spread over repeated noise draws."""
+    aux = fe.AuxiliaryLamp("aux", (0.5 * RS, 0.0, 0.6 * RS), "none")
+    geom = fe.SphereGeometry(RS, GEOM.occluders, auxiliary=aux)
+    cam = _camera()
+    lut = fe.build_lut(cam, geom, (SIZE, SIZE), TH, PH, supersample=2)
+    pix = pixel_grid(SIZE, SIZE)
+    ok = np.isfinite(cam.pixel_directions(pix)[0])
+    wall = np.where(ok[..., None], cam.back_project(pix), [0.0, RS, 0.0])
+    v = wall - np.asarray(aux.position_m)
+    d2 = np.einsum("...i,...i", v, v)
+    cos = np.einsum("...i,...i", wall, v) / (RS * np.sqrt(d2))
+    lit = ~fe.rays_blocked(np.asarray(aux.position_m), v, geom.occluders)
+    h = np.where(lit & (cos > 0), RS * RS * cos / d2, 0.0)
+    beta = 0.05
+
+    def rho(t, p):
+        return 0.97 + 0.0 * t
+
+    dut0 = _render(cam, geom, lambda t, p: 1.0 + 0.5 * np.cos(np.radians(t)) ** 2, rho, 1.0,
+                   30.0)
+    ref0 = _render(cam, geom, lambda t, p: 0 * t, rho, 1.0, 20.0) * (1 + beta * h)
+    zero = np.zeros((SIZE, SIZE))
+    flat = np.ones((SIZE, SIZE))
+    pipe = fe.FisheyePipeline(lut, dark=zero, flat=flat, reference=ref0, reference_dark=zero)
+    clean = pipe.distribution(dut0)
+    assert clean.aux_direct_source == "fit"
+    assert clean.aux_direct_ratio == pytest.approx(beta, rel=0.1)
+    c0 = clean.indirect_ratio
+    m = float((pipe.ratio(dut0) * pipe._h * pipe._usable_f).sum() / pipe._n_usable) / c0
+    rng = np.random.default_rng(17)
+    sigma = 0.01 * float(dut0.max())
+    errors, estimates = [], []
+    for _ in range(24):
+        img_a = dut0 + math.sqrt(2) * sigma * rng.standard_normal(dut0.shape)
+        img_b = dut0 + math.sqrt(2) * sigma * rng.standard_normal(dut0.shape)
+        img = (img_a + img_b) / 2
+        dist = pipe.distribution(img)
+        errors.append(m * (dist.aux_direct_ratio - clean.aux_direct_ratio)
+                      - (dist.indirect_ratio - c0) / c0)
+        u = pipe.indirect_level_u(img, halves=((pipe, img_a), (pipe, img_b)))
+        assert u.regions >= 8
+        estimates.append(u.noise_rel)
+    truth = float(np.sqrt(np.mean(np.square(errors))))
+    assert truth > 0
+    assert float(np.sqrt(np.mean(np.square(estimates)))) == pytest.approx(truth, rel=0.35)
