@@ -627,3 +627,199 @@ def test_pose_in_the_port_from_the_occluders_edges():
     # a frame without the features says so, not a pose
     with pytest.raises(GridCoverageError, match="occluder"):
         fe.estimate_pose(start, fe.SphereGeometry(RS), img)
+
+
+# --- u(ks)'s fisheye inputs, evaluated from the images -----------------------------------------
+
+
+def _cells_w2():
+    return np.broadcast_to(np.maximum(np.sin(np.radians(TH)), math.radians(1) / 4)[:, None],
+                           (TH.size, PH.size - 1)) ** 2
+
+
+def test_cell_noise_from_halves_closed_form():
+    """Halves with a known relative noise r each: the full capture (their mean) has r/√2."""
+    rng = np.random.default_rng(3)
+    th, ph = np.meshgrid(TH, PH[:-1], indexing="ij")
+    signal = 1.0 + 0.5 * np.cos(np.radians(th)) ** 2 + 0.2 * np.sin(np.radians(ph))
+    r = 0.02
+    a = signal * (1 + r * rng.standard_normal(signal.shape))
+    b = signal * (1 + r * rng.standard_normal(signal.shape))
+    seen = np.ones(signal.shape, bool)
+    seen[:20] = False  # hidden cells carry no data: left out
+    a[:20] = 50.0
+    est = fe.cell_noise_from_halves(a, b, seen, TH)
+    assert est.cells == seen.sum()
+    assert est.u_rel == pytest.approx(r / math.sqrt(2), rel=0.03)
+    with pytest.raises(ShapeMismatchError):
+        fe.cell_noise_from_halves(a, b[:, :-1], seen, TH)
+
+
+def test_pipeline_cell_noise_and_indirect_level_u_against_injected_noise(lut):
+    """Known per-pixel Gaussian noise on the DUT and reference images: the half-capture
+    estimate of the per-cell noise is within 20 % of the full capture's true error (its cells
+    against the noise-free image's), and the indirect level's u from its spread between
+    image tiles within 35 % of the spread of c over repeated noise draws."""
+    cam = lut.camera
+    rng = np.random.default_rng(11)
+
+    def intensity(t, p):
+        return 1.0 + 0.5 * np.cos(np.radians(t)) ** 2
+
+    def rho(t, p):
+        return 0.97 + 0.0 * t
+
+    e_ind = 30.0
+    dut0 = _render(cam, GEOM, intensity, rho, 1.0, e_ind)
+    ref0 = _render(cam, GEOM, lambda t, p: 0 * t, rho, 1.0, 20.0)
+    zero = np.zeros((SIZE, SIZE))
+    flat = np.ones((SIZE, SIZE))
+    sigma_d = 0.004 * float(dut0.max())
+    sigma_r = 0.002 * float(ref0.max())
+
+    def noisy(img, sigma):
+        return img + sigma * rng.standard_normal(img.shape)
+
+    d_a, d_b = noisy(dut0, sigma_d), noisy(dut0, sigma_d)
+    r_a, r_b = noisy(ref0, sigma_r), noisy(ref0, sigma_r)
+    halves = []
+    for d, r in ((d_a, r_a), (d_b, r_b)):
+        p = fe.FisheyePipeline(lut, dark=zero, flat=flat, reference=r, reference_dark=zero)
+        halves.append((p.direct_cells(d), p.seen))
+    full = fe.FisheyePipeline(lut, dark=zero, flat=flat, reference=(r_a + r_b) / 2,
+                              reference_dark=zero)
+    clean = fe.FisheyePipeline(lut, dark=zero, flat=flat, reference=ref0, reference_dark=zero)
+    seen = full.seen & clean.seen & halves[0][1] & halves[1][1]
+    est = fe.cell_noise_from_halves(halves[0][0], halves[1][0], seen, TH)
+    err = full.direct_cells((d_a + d_b) / 2) - clean.direct_cells(dut0)
+    signal = clean.direct_cells(dut0)
+    w2 = _cells_w2()
+    truth = math.sqrt(np.sum(w2[seen] * err[seen] ** 2) / np.sum(w2[seen] * signal[seen] ** 2))
+    assert truth > 1e-3  # the injected noise shows
+    assert est.u_rel == pytest.approx(truth, rel=0.2)
+
+    # the indirect level: its tile spread, each tile's noise from the halves, against
+    # repeated draws of the noise (no variation of the level over the wall: τ ≈ 0)
+    pipe = clean
+    levels, noise, estimates, blind = [], [], [], []
+    for _ in range(60):
+        img_a, img_b = noisy(dut0, 6 * sigma_d), noisy(dut0, 6 * sigma_d)
+        img = (img_a + img_b) / 2
+        u = pipe.indirect_level_u(img, halves=((pipe, img_a), (pipe, img_b)))
+        assert u.regions >= 8
+        noise.append(u.noise_rel)
+        estimates.append(u.u_rel)
+        blind.append(pipe.indirect_level_u(img).u_rel)  # no halves: all scatter is τ
+        levels.append(pipe.distribution(img).indirect_ratio)
+    spread = float(np.std(levels, ddof=1) / np.mean(levels))
+    assert spread > 0
+    # the noise part is the level's spread over the draws; τ² estimated from a dozen tiles
+    # adds its own uncertainty (never below the noise part, not far above it without a τ)
+    assert float(np.sqrt(np.mean(np.square(noise)))) == pytest.approx(spread, rel=0.35)
+    assert all(t >= nz for t, nz in zip(estimates, noise, strict=True))
+    assert spread < float(np.sqrt(np.mean(np.square(estimates)))) < 2 * spread
+    assert np.mean(blind) > 1.5 * np.mean(noise)  # conservative without the noise split
+    # noise-free: the level is the same in every tile
+    assert clean.indirect_level_u(dut0).u_rel < 1e-5
+
+
+def test_indirect_level_u_takes_the_level_s_variation_over_the_wall():
+    """The level differs between shadowed regions (the DUT's inter-reflected light not the
+    reference's in shape): noise-free, u is that variation over the tiles, carried to the
+    count-weighted level (a closed form of the tiles' levels)."""
+    cam = _camera()
+    lut = fe.build_lut(cam, GEOM, (SIZE, SIZE), TH, PH, supersample=2)
+    zero = np.zeros((SIZE, SIZE))
+    flat = np.ones((SIZE, SIZE))
+    ref0 = _render(cam, GEOM, lambda t, p: 0 * t, lambda t, p: 0.97 + 0 * t, 1.0, 20.0)
+    pix = pixel_grid(SIZE, SIZE)
+    ripple = 1.0 + 0.01 * np.cos(np.radians(3 * np.nan_to_num(cam.pixel_directions(pix)[1])))
+    dut0 = _render(cam, GEOM, lambda t, p: 1.0 + 0 * t, lambda t, p: 0.97 + 0 * t, 1.0,
+                   30.0) * ripple
+    pipe = fe.FisheyePipeline(lut, dark=zero, flat=flat, reference=ref0, reference_dark=zero)
+    u = pipe.indirect_level_u(dut0, halves=((pipe, dut0), (pipe, dut0)))
+    q = pipe.ratio(dut0).ravel()[pipe._indirect_idx].astype(float)
+    x = lut.map_x.ravel()[pipe._indirect_idx] // u.region_px
+    y = lut.map_y.ravel()[pipe._indirect_idx] // u.region_px
+    _, inv, n = np.unique(y * 10_000 + x, return_inverse=True, return_counts=True)
+    level = np.bincount(inv, weights=q) / n
+    tau2 = np.var(level, ddof=1)
+    assert tau2 > 0
+    expected = math.sqrt(tau2 * np.sum(n.astype(float) ** 2)) / n.sum() / u.level
+    assert u.u_rel == pytest.approx(expected, rel=1e-6)
+
+
+def test_fill_leave_out_is_exact_for_a_constant_and_matches_the_fill_error():
+    """A constant fills exactly (leave-out error 0); for a smooth lobe hidden in a known cap
+    and patch, the leave-out estimate is of the order of the fill's true error there."""
+    th, ph = np.meshgrid(TH, PH[:-1], indexing="ij")
+    seen = np.ones(th.shape, bool)
+    seen[th < 18] = False  # a cap at the top (the holder's)
+    seen[(np.abs(th - 90) < 9) & (np.abs(ph - 180) < 9)] = False  # the camera's port
+    const = np.full(th.shape, 2.0)
+    check = fe.fill_leave_out(np.where(seen, const, 0.0), seen, TH)
+    assert check is not None and check.u_rel < 1e-9 and check.cells > 0
+    d = direction_to_world(th, ph)
+    axis = direction_to_world(20.0, 60.0)
+    lobe = 1.0 + 1.5 * np.maximum(d @ axis, 0.0) ** 3 + 0.3 * d[..., 0]
+    check = fe.fill_leave_out(np.where(seen, lobe, 0.0), seen, TH)
+    assert check is not None
+    assert check.ring_cells == 9  # half as deep as the hidden cap
+    filled = fe.harmonic_fill(np.where(seen, lobe, 0.0), seen)
+    w = np.sin(np.radians(th)) + 1e-3
+    hidden = ~seen
+    true = math.sqrt(np.sum(w[hidden] * (filled[hidden] - lobe[hidden]) ** 2)
+                     / np.sum(w[hidden] * lobe[hidden] ** 2))
+    assert true > 1e-3
+    assert true / 2 < check.u_rel < 2 * true
+    assert fe.fill_leave_out(lobe, np.ones(th.shape, bool), TH) is None
+
+
+def test_indirect_level_u_with_a_fitted_auxiliary_lamp_against_repeated_draws():
+    """The auxiliary lamp's direct light in the reference (β fitted with c from the shadows):
+    u of the level the direct light is left with (δc and β's δ over the wall) from the fit
+    through the image tiles, within 35 % of its spread over repeated noise draws."""
+    aux = fe.AuxiliaryLamp("aux", (0.5 * RS, 0.0, 0.6 * RS), "none")
+    geom = fe.SphereGeometry(RS, GEOM.occluders, auxiliary=aux)
+    cam = _camera()
+    lut = fe.build_lut(cam, geom, (SIZE, SIZE), TH, PH, supersample=2)
+    pix = pixel_grid(SIZE, SIZE)
+    ok = np.isfinite(cam.pixel_directions(pix)[0])
+    wall = np.where(ok[..., None], cam.back_project(pix), [0.0, RS, 0.0])
+    v = wall - np.asarray(aux.position_m)
+    d2 = np.einsum("...i,...i", v, v)
+    cos = np.einsum("...i,...i", wall, v) / (RS * np.sqrt(d2))
+    lit = ~fe.rays_blocked(np.asarray(aux.position_m), v, geom.occluders)
+    h = np.where(lit & (cos > 0), RS * RS * cos / d2, 0.0)
+    beta = 0.05
+
+    def rho(t, p):
+        return 0.97 + 0.0 * t
+
+    dut0 = _render(cam, geom, lambda t, p: 1.0 + 0.5 * np.cos(np.radians(t)) ** 2, rho, 1.0,
+                   30.0)
+    ref0 = _render(cam, geom, lambda t, p: 0 * t, rho, 1.0, 20.0) * (1 + beta * h)
+    zero = np.zeros((SIZE, SIZE))
+    flat = np.ones((SIZE, SIZE))
+    pipe = fe.FisheyePipeline(lut, dark=zero, flat=flat, reference=ref0, reference_dark=zero)
+    clean = pipe.distribution(dut0)
+    assert clean.aux_direct_source == "fit"
+    assert clean.aux_direct_ratio == pytest.approx(beta, rel=0.1)
+    c0 = clean.indirect_ratio
+    m = float((pipe.ratio(dut0) * pipe._h * pipe._usable_f).sum() / pipe._n_usable) / c0
+    rng = np.random.default_rng(17)
+    sigma = 0.01 * float(dut0.max())
+    errors, estimates = [], []
+    for _ in range(24):
+        img_a = dut0 + math.sqrt(2) * sigma * rng.standard_normal(dut0.shape)
+        img_b = dut0 + math.sqrt(2) * sigma * rng.standard_normal(dut0.shape)
+        img = (img_a + img_b) / 2
+        dist = pipe.distribution(img)
+        errors.append(m * (dist.aux_direct_ratio - clean.aux_direct_ratio)
+                      - (dist.indirect_ratio - c0) / c0)
+        u = pipe.indirect_level_u(img, halves=((pipe, img_a), (pipe, img_b)))
+        assert u.regions >= 8
+        estimates.append(u.noise_rel)
+    truth = float(np.sqrt(np.mean(np.square(errors))))
+    assert truth > 0
+    assert float(np.sqrt(np.mean(np.square(estimates)))) == pytest.approx(truth, rel=0.35)
