@@ -70,6 +70,10 @@ def main() -> int:
             ],
             stdout=subprocess.PIPE,
             text=True,
+            # its own session: a Ctrl-C at the terminal reaches this script only, which stops
+            # the daemon first and the lab after it (the daemon makes sure every lamp is dark
+            # through the lab's supplies; a lab gone first leaves it retrying them)
+            start_new_session=True,
         )
         procs.append(sim)
         assert sim.stdout is not None
@@ -106,7 +110,8 @@ def main() -> int:
                 str(args.port),
                 "--state-dir",
                 str(state),
-            ]
+            ],
+            start_new_session=True,  # stopped by this script, in order (above)
         )
         procs.append(serve)
         url = f"http://127.0.0.1:{args.port}"
