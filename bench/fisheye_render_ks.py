@@ -38,6 +38,18 @@ def _off(lab, channel: str) -> None:
     lab.set_supply(channel, output_on=False, voltage_set_v=0.0, current_set_a=0.0)
 
 
+def only_indirect_light(sim, lab, clock, ref) -> None:
+    """Diagnostic (bench only, from the twin's insides): replace the wall pixels of the
+    reference frame by the auxiliary lamp's indirect light alone, its direct light taken out."""
+    sc = sim._scene
+    x = sc.state()[1]
+    term = sc._source("aux")[2]
+    ind = (sc.arriving("aux", x) - term.irradiance / term.flux)[sc.cell]
+    flux = lab.lamp("aux").flux_lm(clock.now())
+    inside = ref[sim._in_circle]
+    ref[sim._in_circle] = np.where(sc.pix_wall, flux * sc.rho_px / math.pi * ind, inside)
+
+
 def run(render: str, size: int, indirect_reference: bool = False) -> list[tuple]:
     clock = ManualClock()
     lab = VirtualLab.from_scenario("default", clock=clock, seed=1)
@@ -65,14 +77,7 @@ def run(render: str, size: int, indirect_reference: bool = False) -> list[tuple]
         clock.advance(300.0)
         ref = sim.sphere_luminance()
         if indirect_reference:
-            sc = sim._scene
-            x = sc.state()[1]
-            term = sc._source("aux")[2]
-            ind = (sc.arriving("aux", x) - term.irradiance / term.flux)[sc.cell]
-            flux = lab.lamp("aux").flux_lm(clock.now())
-            inside = ref[sim._in_circle]
-            ref[sim._in_circle] = np.where(sc.pix_wall, flux * sc.rho_px / math.pi * ind,
-                                           inside)
+            only_indirect_light(sim, lab, clock, ref)
         _off(lab, "supply_aux")
         _set(lab, clock, "supply_dut", lamp.rated_current_a, 60.0)
         clock.advance(3600.0)

@@ -43,6 +43,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from fisheye_render_ks import only_indirect_light  # bench/, beside this script
 
 from spherelab.photometry import fisheye as fe
 from spherelab.photometry.sphere import spatial_correction_absolute
@@ -169,14 +170,7 @@ def _run(on: set[str], size: int) -> tuple[list[tuple], str]:
         _aux_on(lab, clock)
         ref = sim.sphere_luminance()
         if "ind-ref" in on:
-            sc = sim._scene
-            x = sc.state()[1]
-            term = sc._source("aux")[2]
-            ind = (sc.arriving("aux", x) - term.irradiance / term.flux)[sc.cell]
-            flux = lab.lamp("aux").flux_lm(clock.now())
-            inside = ref[sim._in_circle]
-            ref[sim._in_circle] = np.where(sc.pix_wall, flux * sc.rho_px / math.pi * ind,
-                                           inside)
+            only_indirect_light(sim, lab, clock, ref)
         _off(lab, "supply_aux")
         _set(lab, clock, "supply_dut", lamp.rated_current_a, 2 * lamp.rated_voltage_v + 5)
         clock.advance(3600.0)

@@ -53,6 +53,26 @@ def max_priority() -> int:
     return os.sched_get_priority_max(os.SCHED_FIFO)
 
 
+def fifo_refused(priority: int) -> OSError | None:
+    """Try SCHED_FIFO at ``priority`` on a short-lived probe thread (so no thread of the
+    caller's changes policy): None if the kernel allows it, else its refusal."""
+    refused: list[OSError] = []
+
+    def probe() -> None:
+        me = threading.get_native_id()
+        try:
+            os.sched_setscheduler(me, _FIFO, os.sched_param(priority))
+        except OSError as exc:
+            refused.append(exc)
+            return
+        os.sched_setscheduler(me, _OTHER, os.sched_param(0))
+
+    t = threading.Thread(target=probe, name="realtime-probe")
+    t.start()
+    t.join()
+    return refused[0] if refused else None
+
+
 def policy_of(native_id: int) -> int:
     """The scheduling policy of a thread (its native id), without the reset-on-fork flag."""
     return os.sched_getscheduler(native_id) & _POLICY_MASK
@@ -102,22 +122,9 @@ class RealTime:
         if self.priority == 0:
             log.info("real-time sampling is off (realtime_priority = 0)")
             return False
-        refused: list[OSError] = []
-
-        def probe() -> None:
-            me = threading.get_native_id()
-            try:
-                os.sched_setscheduler(me, _FIFO, os.sched_param(self.priority))
-            except OSError as exc:
-                refused.append(exc)
-                return
-            os.sched_setscheduler(me, _OTHER, os.sched_param(0))
-
-        t = threading.Thread(target=probe, name="realtime-probe")
-        t.start()
-        t.join()
-        if refused:
-            self.problem = self._why(refused[0])
+        refused = fifo_refused(self.priority)
+        if refused is not None:
+            self.problem = self._why(refused)
             log.warning("real-time sampling is off: %s; the sequencer samples under the normal "
                         "scheduler. To switch it off without this warning: [station] "
                         "realtime_priority = 0 (or serve --realtime-priority 0)", self.problem)

@@ -20,26 +20,14 @@ from pathlib import Path
 
 import pytest
 
+from spherelab.daemon import realtime
 from spherelab.daemon.realtime import RealTime, lent, policy_of
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
 def _may_fifo() -> bool:
-    ok: list[bool] = []
-
-    def probe() -> None:
-        try:
-            os.sched_setscheduler(threading.get_native_id(), os.SCHED_FIFO | os.SCHED_RESET_ON_FORK,
-                                  os.sched_param(1))
-            ok.append(True)
-        except OSError:
-            ok.append(False)
-
-    t = threading.Thread(target=probe)
-    t.start()
-    t.join()
-    return ok[0]
+    return realtime.fifo_refused(1) is None
 
 
 needs_rt = pytest.mark.requires(None if _may_fifo() else

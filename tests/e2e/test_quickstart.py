@@ -16,6 +16,7 @@ import subprocess
 import sys
 import time
 import urllib.request
+from collections.abc import Callable
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -27,16 +28,17 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _read_until(fd: int, marker: bytes, timeout_s: float) -> bytes:
+def _read_until(fd: int, done: Callable[[bytes], bool], timeout_s: float) -> bytes:
+    """What the terminal shows until ``done(what it showed)`` or the timeout."""
     buf = b""
     end = time.monotonic() + timeout_s
-    while marker not in buf and time.monotonic() < end:
+    while not done(buf) and time.monotonic() < end:
         ready, _, _ = select.select([fd], [], [], 0.2)
         if ready:
             try:
                 buf += os.read(fd, 65536)
-            except OSError:
-                break
+            except OSError:  # nobody holds the terminal open (yet/any more)
+                time.sleep(0.2)
     return buf
 
 
@@ -47,7 +49,7 @@ def test_ctrl_c_at_the_terminal_stops_the_daemon_before_the_lab(tmp_path: Path) 
         os.execv(sys.executable, [sys.executable, str(ROOT / "scripts" / "quickstart.py"),
                                   "--port", str(port), "--state-dir", str(tmp_path / "qs")])
     try:
-        out = _read_until(fd, b"Ctrl-C stops", 120)
+        out = _read_until(fd, lambda b: b"Ctrl-C stops" in b, 120)
         assert b"Ctrl-C stops" in out, out.decode(errors="replace")[-3000:]
         text = out.decode(errors="replace")
         console = re.search(r"console:\s+(\S+)", text)
@@ -60,21 +62,17 @@ def test_ctrl_c_at_the_terminal_stops_the_daemon_before_the_lab(tmp_path: Path) 
         with urllib.request.urlopen(req, timeout=10) as r:
             assert r.status == 200  # the printed token is one the daemon takes
         os.write(fd, b"\x03")  # Ctrl-C, through the terminal's line discipline
-        rest = b""
-        status = None
-        end = time.monotonic() + 120
-        while time.monotonic() < end:
+        exited: list[int] = []
+
+        def quickstart_exited(_: bytes) -> bool:
             done, status = os.waitpid(pid, os.WNOHANG)
             if done:
-                break
-            ready, _, _ = select.select([fd], [], [], 0.2)
-            if ready:
-                try:
-                    rest += os.read(fd, 65536)
-                except OSError:
-                    pass
-        else:
-            raise AssertionError("quickstart still running 120 s after Ctrl-C")
+                exited.append(status)
+            return bool(exited)
+
+        rest = _read_until(fd, quickstart_exited, 120)
+        assert exited, "quickstart still running 120 s after Ctrl-C"
+        status = exited[0]
         tail = rest.decode(errors="replace")
         assert os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0, tail[-3000:]
         assert "spherelab sim: stopped" in tail, tail[-3000:]

@@ -18,6 +18,7 @@ from pathlib import Path
 import pytest
 from labkit import Lab
 
+from spherelab.daemon import realtime
 from spherelab.daemon.realtime import policy_of
 from spherelab.daemon.sequencer.executor import wait_for
 from spherelab.protocols import compute
@@ -54,20 +55,7 @@ limit_rel = 1.0
 
 
 def _may_fifo() -> bool:
-    got: list[bool] = []
-
-    def probe() -> None:
-        try:
-            os.sched_setscheduler(threading.get_native_id(),
-                                  os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(1))
-            got.append(True)
-        except OSError:
-            got.append(False)
-
-    t = threading.Thread(target=probe)
-    t.start()
-    t.join()
-    return got[0]
+    return realtime.fifo_refused(1) is None
 
 
 pytestmark = pytest.mark.requires(None if _may_fifo() else
