@@ -110,7 +110,7 @@ class RealTime:
         self.priority = priority
         self.available = False  # known after start()
         self.problem: str | None = None  # why not, when asked for and refused
-        self.tripped = False  # a runaway used up RLIMIT_RTTIME: off for good
+        self.tripped = False  # a runaway used up RLIMIT_RTTIME (its threads demoted): off for good
         self._lock = threading.Lock()
         self._running: dict[int, int] = {}  # native id -> sections holding it real-time
 
@@ -170,13 +170,19 @@ class RealTime:
                         "(RLIMIT_RTTIME) keeps its default action and ends the process")
 
     def _runaway(self, signum: int, frame: object) -> None:
-        """SIGXCPU: a real-time thread ran RLIMIT_RTTIME of CPU without blocking."""
-        self.tripped = True
+        """SIGXCPU: a real-time thread ran RLIMIT_RTTIME of CPU without blocking.  Python runs
+        this on the main thread, between its bytecodes: the daemon's main thread runs the event
+        loop, which wakes on the signal (a main thread asleep in one long wait would delay it;
+        the hard limit's SIGKILL is the backstop)."""
+        self.available = False  # no section promotes a thread from here on
         with self._lock:
             threads = list(self._running)
         for tid in threads:
             with contextlib.suppress(OSError):
                 os.sched_setscheduler(tid, _OTHER, os.sched_param(0))
+        # only now: whoever sees ``tripped`` finds every thread back on the normal scheduler
+        # (set first, the spinning thread saw it and read its policy before the demotion)
+        self.tripped = True
         log.error("a real-time section used RLIMIT_RTTIME (%s) of CPU without blocking: "
                   "thread(s) %s put back on the normal scheduler, and real-time sampling is "
                   "off until the daemon restarts; this is a bug, report it with the log",

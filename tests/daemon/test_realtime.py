@@ -209,7 +209,10 @@ _RUNAWAY = textwrap.dedent("""
 
     t = threading.Thread(target=spin)
     t.start()
-    t.join()
+    # Python runs signal handlers on the main thread between bytecodes: like the daemon's
+    # (its event loop), this one keeps running instead of sleeping in one join
+    while t.is_alive():
+        t.join(0.01)
     print("RESULT", soft, rt.tripped, seen, flush=True)
 """)
 
