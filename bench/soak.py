@@ -79,7 +79,7 @@ CHECKPOINT = "checkpoint"  # the sequencer's resume notes (not published on SSE)
 INSTRUMENTS = ("photometer", "supply_std", "supply_aux", "supply_dut", "spectroradiometer",
                "relay", "climate", "fisheye")
 TRANSIENT = ("delay", "timeout", "garbage", "disconnect", "error")
-# as tests/e2e/test_faults.py: a 0.5 wall-s cut is inside every driver's reconnect window
+# as tests/e2e/faultmatrix.py: a 0.5 wall-s cut is inside every driver's reconnect window
 DISCONNECT_S = 0.5
 DELAY_S = (0.05, 0.3)
 COOLDOWN_S = 12.0

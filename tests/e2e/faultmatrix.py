@@ -10,8 +10,11 @@ lit where the protocol lights one):
   that no longer answers is cut off by its interlock contact on the relay board), and every
   reading reported on SSE is stored.
 
-A table of case → outcome is written to ``<basetemp>/e2e-fault-table.txt`` and printed
-(``pytest -s``)."""
+The matrix runs as three modules, each on its own virtual lab so that the suite's workers
+share it: ``test_faults_supplies.py`` (the three lamp supplies, with lamp burnout),
+``test_faults_readers.py`` (photometer, spectroradiometer, fisheye camera) and
+``test_faults_peripherals.py`` (relay board, climate sensor). Each writes a table of case →
+outcome to ``<basetemp>/e2e-fault-table-<module>.txt`` and prints it (``pytest -s``)."""
 
 from __future__ import annotations
 
@@ -25,7 +28,14 @@ from e2ekit import TERMINAL, LabDaemon, Operator, SseFollower, submit, wait_stat
 
 TRANSIENT = ("delay", "timeout", "garbage", "disconnect", "error")
 PERMANENT = ("permanent",)
+# flux: a transient fault must leave the DUT's result where a faultless run of the same
+# protocol puts it (FLUX_REL of each other: a run's noise is 0.009 %, so the difference of two
+# is 4σ inside), and both within FLUX_TRUTH_REL of the truth. Against the truth alone the
+# tolerance left 0.02 % for noise: the faultless substitution of led_spot sits +0.029 % above
+# the twin's truth (15 cases of the matrix: +0.016 … +0.047 %), and one case at +0.0505 %
+# failed a CI run
 FLUX_REL = 5e-4
+FLUX_TRUTH_REL = 1e-3
 # CCT: the spectrum is measured in the sphere with the DUT in it and corrected with the empty
 # sphere's T_rel; the twin's spectral throughput depends on the load and the distribution
 # (led_spot's is 0.54 % higher at 400 nm), a bias of up to 4.1 K that no correction of the
@@ -67,22 +77,31 @@ KNOWN: dict[tuple[str, str], str] = {
     # watcher trip then LEFT THE LAMP LIT on a supply that answered again; a 0.5 s HID
     # disconnect of the relay board or the climate sensor failed the run (3 tries, no wait)
 }
-CASES = [(inst, kind) for inst in PLAN for kind in (*TRANSIENT, *PERMANENT)]
-CASES += [(inst, "burnout") for inst in BURNOUT]
-PARAMS = [pytest.param(i, k, id=f"{i}-{k}",
-                       marks=[pytest.mark.xfail(strict=True, reason=KNOWN[i, k])]
-                       if (i, k) in KNOWN else [])
-          for i, k in CASES]
-TABLE: list[dict[str, Any]] = []
+
+
+def cases(instruments: tuple[str, ...]) -> list[Any]:
+    """The matrix's cases for ``instruments`` (every fault kind, and burnout for a supply), as
+    parameters of ``("instrument", "kind")``."""
+    assert set(instruments) <= set(PLAN), set(instruments) - set(PLAN)
+    pairs = [(inst, kind) for inst in instruments for kind in (*TRANSIENT, *PERMANENT)]
+    pairs += [(inst, "burnout") for inst in instruments if inst in BURNOUT]
+    return [pytest.param(i, k, id=f"{i}-{k}",
+                         marks=[pytest.mark.xfail(strict=True, reason=KNOWN[i, k])]
+                         if (i, k) in KNOWN else [])
+            for i, k in pairs]
 
 
 @pytest.fixture(scope="module")
-def table_file(tmp_path_factory: pytest.TempPathFactory) -> Any:
-    path = Path(tmp_path_factory.getbasetemp()) / "e2e-fault-table.txt"
-    yield path
+def fault_table(request: pytest.FixtureRequest,
+                tmp_path_factory: pytest.TempPathFactory) -> Any:
+    """The module's rows of case → outcome, written out and printed when the module ends."""
+    module = request.module.__name__.rpartition(".")[2]
+    path = Path(tmp_path_factory.getbasetemp()) / f"e2e-fault-table-{module}.txt"
+    rows: list[dict[str, Any]] = []
+    yield rows
     lines = [f"{'instrument':<18} {'fault':<11} {'protocol':<16} {'expected':<10} "
              f"{'outcome':<10} {'wall_s':>6}  detail"]
-    for row in TABLE:
+    for row in rows:
         lines.append(f"{row['instrument']:<18} {row['fault']:<11} {row['protocol']:<16} "
                      f"{row['expected']:<10} {row['outcome']:<10} {row['wall_s']:>6.1f}  "
                      f"{row['detail']}")
@@ -106,16 +125,26 @@ def aged_standard_factor(lab: LabDaemon, truth: dict[str, Any]) -> float:
     return float(truth["lamps"]["std_1"]["flux_lm"]) / float(now)
 
 
+def dut_error(lab: LabDaemon, result: dict[str, Any],
+              truth: dict[str, Any]) -> tuple[float, float]:
+    """led_spot's relative flux error and CCT error (K) against the truth."""
+    got = result["duts"]["led_spot"]
+    want = truth["lamps"]["led_spot"]["flux_lm"] * aged_standard_factor(lab, truth)
+    return got["flux_lm"] / want - 1, got["cct_k"] - truth["duts"]["led_spot"]["cct_k"]
+
+
 def check_tolerance(lab: LabDaemon, protocol: str, result: dict[str, Any],
                     truth: dict[str, Any], baseline: dict[str, Any] | None) -> str:
-    """'' when the result is within tolerance of the truth, else what is off."""
+    """What is off, or a text starting 'within tolerance' when the result is within tolerance
+    of the truth."""
     if protocol == "dut":
-        got = result["duts"]["led_spot"]
-        want = truth["lamps"]["led_spot"]["flux_lm"] * aged_standard_factor(lab, truth)
-        err = got["flux_lm"] / want - 1
-        cct = got["cct_k"] - truth["duts"]["led_spot"]["cct_k"]
-        ok = abs(err) < FLUX_REL and abs(cct) < CCT_K
-        return "" if ok else f"flux {err * 100:+.4f} %, CCT {cct:+.2f} K"
+        assert baseline is not None
+        err, cct = dut_error(lab, result, truth)
+        base = baseline["_dut_flux_err"]
+        ok = abs(err) < FLUX_TRUTH_REL and abs(err - base) < FLUX_REL and abs(cct) < CCT_K
+        seen = (f"flux {err * 100:+.4f} % (a faultless run: {base * 100:+.4f} %), "
+                f"CCT {cct:+.2f} K")
+        return f"within tolerance: {seen}" if ok else seen
     if protocol == "self_absorption":
         got = result.get("duts", {}).get("led_omni", {}).get("alpha_v")
         if got is None:
@@ -202,10 +231,22 @@ def baseline(lab: LabDaemon, operator: Operator) -> dict[str, Any]:
     return result
 
 
-@pytest.mark.parametrize(("instrument", "kind"), PARAMS)
-def test_fault(lab: LabDaemon, operator: Operator, truth_default: dict[str, Any],
-               baseline: dict[str, Any], table_file: Path, instrument: str,
-               kind: str) -> None:
+@pytest.fixture(scope="module")
+def baseline_dut(lab: LabDaemon, operator: Operator,
+                 truth_default: dict[str, Any]) -> dict[str, Any]:
+    """A faultless run of the DUT plan's protocol, and its flux error against the truth."""
+    run_id = submit(lab.api, "dut", DUT_PARAMS)
+    run = wait_state(lab.api, run_id, timeout_s=240)
+    assert run["state"] == "completed", run["failure_reason"]
+    result = lab.api.get(f"/runs/{run_id}/result")
+    result["_dut_flux_err"], _ = dut_error(lab, result, truth_default)
+    assert abs(result["_dut_flux_err"]) < FLUX_TRUTH_REL, result["_dut_flux_err"]
+    return result
+
+
+def run_case(lab: LabDaemon, truth_default: dict[str, Any], fault_table: list[dict[str, Any]],
+             request: pytest.FixtureRequest, instrument: str, kind: str) -> None:
+    """One case of the matrix: inject, run, judge (the module docstring says how)."""
     protocol, params, trigger = PLAN[instrument]
     if kind == "burnout":
         protocol, params, trigger = {
@@ -214,6 +255,10 @@ def test_fault(lab: LabDaemon, operator: Operator, truth_default: dict[str, Any]
             "supply_dut": ("dut", DUT_PARAMS, "stabilise["),
         }[instrument]
     expected = "completed" if kind in TRANSIENT else "failed"
+    # the faultless run a completed DUT case is judged beside, taken before the first one
+    reference = None
+    if expected == "completed" and protocol in ("dut", "standard_lamp"):
+        reference = request.getfixturevalue("baseline_dut" if protocol == "dut" else "baseline")
     fault: dict[str, Any] = {"instrument": instrument, "kind": kind,
                              "count": None if kind == "permanent" else 1,
                              "params": dict(FAULT_PARAMS.get(kind, {}))}
@@ -229,7 +274,7 @@ def test_fault(lab: LabDaemon, operator: Operator, truth_default: dict[str, Any]
     sse = SseFollower(lab.api, run_id)
     row: dict[str, Any] = {"instrument": instrument, "fault": kind, "protocol": protocol,
                            "expected": expected, "outcome": "?", "wall_s": 0.0, "detail": ""}
-    TABLE.append(row)
+    fault_table.append(row)
     try:
         if trigger is not None:
             sse.wait_for(lambda e: e["type"] == "step" and e["data"]["phase"] == "start"
@@ -275,9 +320,9 @@ def test_fault(lab: LabDaemon, operator: Operator, truth_default: dict[str, Any]
             assert run["state"] == "completed", run["failure_reason"]
             result = lab.api.get(f"/runs/{run_id}/result")
             result["id"] = run_id
-            off = check_tolerance(lab, protocol, result, truth_default, baseline)
+            off = check_tolerance(lab, protocol, result, truth_default, reference)
             details.append(off or "within tolerance")
-            assert not off, off
+            assert not off or off.startswith("within tolerance"), off
         else:
             assert run["state"] == "failed", f"run {run['state']}"
             reason = run["failure_reason"] or ""

@@ -1,0 +1,25 @@
+"""The fault matrix (``faultmatrix.py`` says what each case injects and checks) for
+the three lamp supplies (the standard lamp's, the auxiliary lamp's, the DUT's): every fault
+kind, and each one's lamp burning out.
+On a virtual lab of its own, so that the matrix's three modules run side by side."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import pytest
+from e2ekit import LabDaemon, Operator
+from faultmatrix import baseline, baseline_dut, cases, fault_table, run_case
+
+# the matrix's module-scoped fixtures, used here by name
+__all__ = ["baseline", "baseline_dut", "fault_table"]
+
+
+INSTRUMENTS = ("supply_std", "supply_aux", "supply_dut")
+
+
+@pytest.mark.parametrize(("instrument", "kind"), cases(INSTRUMENTS))
+def test_fault(lab: LabDaemon, operator: Operator, truth_default: dict[str, Any],
+               fault_table: list[dict[str, Any]], request: pytest.FixtureRequest,
+               instrument: str, kind: str) -> None:
+    run_case(lab, truth_default, fault_table, request, instrument, kind)
