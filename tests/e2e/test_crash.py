@@ -23,7 +23,12 @@ from typing import Any
 import pytest
 from e2ekit import LabDaemon, Operator, SseFollower, submit, wait_state
 
+# a resumed run's flux is judged beside a faultless run's in the same lab (FLUX_REL of each
+# other: a run's noise is ~0.01 %), and both against the truth (FLUX_TRUTH_REL): the faultless
+# substitution of led_spot sits about +0.03 % above the twin's truth, so 5e-4 from the truth
+# alone left a 2σ margin for the noise (the fault matrix failed a CI run on it)
 FLUX_REL = 5e-4
+FLUX_TRUTH_REL = 1e-3
 DUT = "led_spot"
 PARAMS = {"standard_lamp": "std_1", "dut": DUT}  # the shipped protocol defaults
 TABLE: list[dict[str, Any]] = []
@@ -41,6 +46,25 @@ def crash_table(tmp_path_factory: pytest.TempPathFactory) -> Any:
     text = "\n".join(lines) + "\n"
     path.write_text(text, encoding="utf-8")
     print(f"\n\ncrash table ({path}):\n{text}")
+
+
+@pytest.fixture(scope="module")
+def faultless(lab: LabDaemon, operator: Operator, truth_default: dict[str, Any]) -> float:
+    """The flux error against the truth of a run that nothing interrupts."""
+    run_id = submit(lab.api, "dut", PARAMS)
+    run = wait_state(lab.api, run_id, timeout_s=240)
+    assert run["state"] == "completed", run["failure_reason"]
+    got = lab.api.get(f"/runs/{run_id}/result")["duts"][DUT]
+    aged = (truth_default["lamps"]["std_1"]["flux_lm"]
+            / lab.control.get("/truth")["lamps"]["std_1"]["flux_lm"])
+    err = float(got["flux_lm"] / (truth_default["lamps"][DUT]["flux_lm"] * aged) - 1)
+    assert abs(err) < FLUX_TRUTH_REL, f"a faultless run: flux {err * 100:+.4f} % vs truth"
+    return err
+
+
+def judge_flux(err: float, faultless: float, details: list[str]) -> None:
+    details.append(f"flux {err * 100:+.4f} % vs truth (a faultless run: {faultless * 100:+.4f} %)")
+    assert abs(err) < FLUX_TRUTH_REL and abs(err - faultless) < FLUX_REL, details[-1]
 
 
 # this module's station ramps the standard lamp at 0.02 A/s (a setting a lab may choose):
@@ -109,7 +133,7 @@ POINTS = {
 
 @pytest.mark.parametrize("point", POINTS)
 def test_kill_restart_resume(lab: LabDaemon, operator: Operator, truth_default: dict[str, Any],
-                             crash_table: Path, point: str) -> None:
+                             crash_table: Path, faultless: float, point: str) -> None:
     row = {"point": point, "killed_in": "?", "after": "?", "resumed": "?", "detail": ""}
     TABLE.append(row)
     details: list[str] = []
@@ -164,8 +188,7 @@ def test_kill_restart_resume(lab: LabDaemon, operator: Operator, truth_default: 
         aged = (truth_default["lamps"]["std_1"]["flux_lm"]
                 / lab.control.get("/truth")["lamps"]["std_1"]["flux_lm"])
         err = got["flux_lm"] / (truth_default["lamps"][DUT]["flux_lm"] * aged) - 1
-        details.append(f"flux {err * 100:+.4f} % vs truth")
-        assert abs(err) < FLUX_REL
+        judge_flux(err, faultless, details)
         # the readings from before the crash are still there, and more were added
         after = {r["seq"] for r in lab.api.readings(run_id)}
         assert set(stored) <= after and len(after) > len(stored)
@@ -175,7 +198,7 @@ def test_kill_restart_resume(lab: LabDaemon, operator: Operator, truth_default: 
 
 def test_power_cut_of_daemon_and_lab_together(lab: LabDaemon, operator: Operator,
                                               truth_default: dict[str, Any],
-                                              crash_table: Path) -> None:
+                                              crash_table: Path, faultless: float) -> None:
     row = {"point": "power cut (both)", "killed_in": "?", "after": "?", "resumed": "?",
            "detail": ""}
     TABLE.append(row)
@@ -221,8 +244,7 @@ def test_power_cut_of_daemon_and_lab_together(lab: LabDaemon, operator: Operator
         assert done["state"] == "completed", done["failure_reason"]
         got = lab.api.get(f"/runs/{run_id}/result")["duts"][DUT]
         err = got["flux_lm"] / (truth_default["lamps"][DUT]["flux_lm"] * aged) - 1
-        details.append(f"flux {err * 100:+.4f} % vs truth")
-        assert abs(err) < FLUX_REL
+        judge_flux(err, faultless, details)
         after = {r["seq"] for r in lab.api.readings(run_id)}
         assert set(stored) <= after and len(after) > len(stored)
     finally:
