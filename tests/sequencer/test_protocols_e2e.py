@@ -146,6 +146,18 @@ def test_srdf_import_protocol(default_lab, tmp_path):
     assert imported["max"] == pytest.approx(truth["srdf_max"] / mean, rel=1e-6)
 
 
+def start_standard_warm_up(default_lab, store, seq):
+    """A standard_lamp run with a warm-up that never ends, confirmed; its id."""
+    rid = store.create_run("standard_lamp", {"standard_lamp": "std_1",
+                                             "standard_warmup_s": 1e7})["id"]
+    seq.submitted(rid)
+    run = wait_for(store, rid, ("awaiting_operator",), 60)
+    default_lab.rig.lab.mount(run["awaiting"]["mount"])
+    store.transition(rid, "running", expected_from=("awaiting_operator",), reason="confirmed")
+    seq.control(rid, "confirm", store.get_run(rid))
+    return rid
+
+
 def test_shutdown_leaves_the_run_interrupted_and_lamps_down(default_lab, tmp_path):
     """Stopped while the standard lamp burns in its warm-up (a lamp really lit, not a mount
     step with every lamp off): the lamp ramps down at its rate, the run is interrupted."""
@@ -153,13 +165,7 @@ def test_shutdown_leaves_the_run_interrupted_and_lamps_down(default_lab, tmp_pat
     lab = default_lab.rig.lab
     seq = Sequencer(default_lab.rig.station)
     seq.attach(store)
-    rid = store.create_run("standard_lamp", {"standard_lamp": "std_1",
-                                             "standard_warmup_s": 1e7})["id"]
-    seq.submitted(rid)
-    run = wait_for(store, rid, ("awaiting_operator",), 60)
-    lab.mount(run["awaiting"]["mount"])
-    store.transition(rid, "running", expected_from=("awaiting_operator",), reason="confirmed")
-    seq.control(rid, "confirm", store.get_run(rid))
+    rid = start_standard_warm_up(default_lab, store, seq)
     try:
         end = time.monotonic() + 120
         while not any(e["step"].endswith("warm_up") for e in store.step_events(rid)):
@@ -182,3 +188,40 @@ def test_shutdown_leaves_the_run_interrupted_and_lamps_down(default_lab, tmp_pat
     assert down and max(steps) <= 0.05 + 1e-3  # a ramp at 0.1 A/s, not a cut
     ramps = store.readings(rid, quantity="lamp_ramp")
     assert ramps[-1]["extra"]["phase"] == "down"
+
+
+def test_a_stop_between_a_waits_pause_point_and_its_cancel_check_interrupts(default_lab,
+                                                                            tmp_path):
+    """The stop sets the sequencer's stop flag, then every run's cancel. A wait that passed
+    its pause point just before the flag was set meets the cancel next, which alone reads as
+    an abort: the run must still end interrupted (resumable), not stay "running" with an
+    "aborted" note (a CI run caught it, the test's stop landing in that window under load).
+    Here the stop is made to land in the window every time."""
+    store = open_store(f"sqlite:///{tmp_path}/db.sqlite", tmp_path / "state")
+    seq = Sequencer(default_lab.rig.station)
+    real = seq._pause_point
+    stopped = []
+
+    def pause_point(run_id):
+        real(run_id)
+        ctx = seq._contexts.get(run_id)
+        if not stopped and ctx is not None and ctx.step_name.endswith("warm_up"):
+            stopped.append(run_id)
+            seq.begin_shutdown("the daemon is shutting down")  # after the check, before cancel's
+
+    seq._pause_point = pause_point
+    seq.attach(store)
+    try:
+        rid = start_standard_warm_up(default_lab, store, seq)
+        end = time.monotonic() + 120
+        while not stopped and time.monotonic() < end:
+            time.sleep(0.01)
+        assert stopped, "the warm-up's wait never reached its pause point"
+        seq.shutdown(10)
+    finally:
+        default_lab.rig.lab.mount(None)
+    run = store.get_run(rid)
+    assert run["state"] == "interrupted", run
+    assert "resume to continue" in run["failure_reason"]
+    assert not store.readings(rid, quantity="aborted")
+    assert all_off(default_lab.rig.lab)
