@@ -29,11 +29,11 @@ from e2ekit import TERMINAL, LabDaemon, Operator, SseFollower, submit, wait_stat
 TRANSIENT = ("delay", "timeout", "garbage", "disconnect", "error")
 PERMANENT = ("permanent",)
 # flux: a transient fault must leave the DUT's result where a faultless run of the same
-# protocol puts it (FLUX_REL of each other: a run's noise is 0.009 %, so the difference of two
-# is 4σ inside), and both within FLUX_TRUTH_REL of the truth. Against the truth alone the
-# tolerance left 0.02 % for noise: the faultless substitution of led_spot sits +0.029 % above
-# the twin's truth (15 cases of the matrix: +0.016 … +0.047 %), and one case at +0.0505 %
-# failed a CI run
+# protocol puts it (FLUX_REL of each other: a run's noise is about 0.0095 %, so the difference
+# of two has σ 0.013 % and FLUX_REL is 3.7σ), and both within FLUX_TRUTH_REL of the truth.
+# Against the truth alone the tolerance left 0.02 % for noise: the faultless substitution of
+# led_spot sits +0.029 % above the twin's truth (15 cases of the matrix: +0.016 … +0.047 %),
+# and one case at +0.0505 % failed a CI run
 FLUX_REL = 5e-4
 FLUX_TRUTH_REL = 1e-3
 # CCT: the spectrum is measured in the sphere with the DUT in it and corrected with the empty
