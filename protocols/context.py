@@ -145,8 +145,11 @@ class StepContext:
 
     def _leave_if_cancelled(self) -> None:
         # the sequencer stores the abort (or sets its stop) before it sets cancel, so the
-        # pause point has raised already; a cancel nobody explained still ends the wait
+        # pause point asked again raises what it was (ShuttingDown for a stop, which leaves the
+        # run resumable): asked before the cancel was set, it may have found neither yet. A
+        # cancel nobody explained still ends the wait
         if self.cancel.is_set():
+            self.pause_point()
             raise RunAborted()
 
     # --- lamps -------------------------------------------------------------------------------

@@ -733,20 +733,13 @@ class Sequencer:
             store.transition(run_id, "completed", reason="all steps done")
         except RunAborted:
             self._safe_down(ctx)
-            if self._stop.is_set() and self._state_of(run_id) != "aborted":
-                # the stop's cancel, not an abort: it reached a wait between its pause point
-                # (which had found the stop not yet set) and its cancel check, so the wait took
-                # it for an abort; the run was stopped and is resumable, as below
-                self._end(run_id, "interrupted", f"{self.stop_reason}; resume to continue",
-                          call)
-            else:
-                store.append_reading(
-                    run_id,
-                    kind="note",
-                    quantity="aborted",
-                    value=None,
-                    extra={"step": call.id if call else None, "lamps": "ramped down"},
-                )
+            store.append_reading(
+                run_id,
+                kind="note",
+                quantity="aborted",
+                value=None,
+                extra={"step": call.id if call else None, "lamps": "ramped down"},
+            )
         except ShuttingDown:
             self._safe_down(ctx)
             self._end(run_id, "interrupted", f"{self.stop_reason}; resume to continue", call)
