@@ -244,6 +244,19 @@ def baseline_dut(lab: LabDaemon, operator: Operator,
     return result
 
 
+def matrix_test(instruments: tuple[str, ...]) -> Any:
+    """The test function of a module of the matrix: every case of ``instruments``. The module
+    also imports the fixtures it uses (``baseline``, ``baseline_dut``, ``fault_table``)."""
+
+    @pytest.mark.parametrize(("instrument", "kind"), cases(instruments))
+    def test_fault(lab: LabDaemon, operator: Operator, truth_default: dict[str, Any],
+                   fault_table: list[dict[str, Any]], request: pytest.FixtureRequest,
+                   instrument: str, kind: str) -> None:
+        run_case(lab, truth_default, fault_table, request, instrument, kind)
+
+    return test_fault
+
+
 def run_case(lab: LabDaemon, truth_default: dict[str, Any], fault_table: list[dict[str, Any]],
              request: pytest.FixtureRequest, instrument: str, kind: str) -> None:
     """One case of the matrix: inject, run, judge (the module docstring says how)."""

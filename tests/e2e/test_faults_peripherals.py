@@ -2,23 +2,9 @@
 the relay board (interlocks and the shutter) and the climate sensor.
 On a virtual lab of its own, so that the matrix's three modules run side by side."""
 
-from __future__ import annotations
+from faultmatrix import baseline, baseline_dut, fault_table, matrix_test
 
-from typing import Any
+# the matrix's module-scoped fixtures, used by the test by name
+__all__ = ["baseline", "baseline_dut", "fault_table", "test_fault"]
 
-import pytest
-from e2ekit import LabDaemon, Operator
-from faultmatrix import baseline, baseline_dut, cases, fault_table, run_case
-
-# the matrix's module-scoped fixtures, used here by name
-__all__ = ["baseline", "baseline_dut", "fault_table"]
-
-
-INSTRUMENTS = ("relay", "climate")
-
-
-@pytest.mark.parametrize(("instrument", "kind"), cases(INSTRUMENTS))
-def test_fault(lab: LabDaemon, operator: Operator, truth_default: dict[str, Any],
-               fault_table: list[dict[str, Any]], request: pytest.FixtureRequest,
-               instrument: str, kind: str) -> None:
-    run_case(lab, truth_default, fault_table, request, instrument, kind)
+test_fault = matrix_test(("relay", "climate"))
