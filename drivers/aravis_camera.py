@@ -323,13 +323,16 @@ class AravisCamera(ReconnectAttemptKnobs, Camera):
         ids = [self._arv.get_device_id(i) for i in range(self._arv.get_n_devices())]
         return self.camera_id in ids
 
-    def _reconnect(self) -> None:
+    def _drop_stream(self) -> None:
         if self._present():
             self._stop()
         else:
             # a vanished camera would make stop_acquisition wait out every GVCP retry
             self._running = False
             self._stream = None
+
+    def _reconnect(self) -> None:
+        self._drop_stream()
         self._cam = None
 
         def reopen() -> None:
@@ -371,6 +374,7 @@ class AravisCamera(ReconnectAttemptKnobs, Camera):
                 self._reconnect()  # it was gone at the last call; look for it again
             self._camera()
             tries = self.recovery.operation("acquire")
+            bad_in_a_row = 0  # incomplete frames since the last good one, this call
             while True:
                 tries.attempt()
                 try:
@@ -398,7 +402,17 @@ class AravisCamera(ReconnectAttemptKnobs, Camera):
                 if status != self._arv.BufferStatus.SUCCESS:
                     self.lost_frames += 1
                     self._stream.push_buffer(buf)
-                    if tries.failed(f"incomplete frame ({status})", Recovery.RESYNC):
+                    # a buffer handed back unfilled (CLEARED: the receiving thread could not
+                    # place the camera's packets in it; CI saw a freshly restarted camera give
+                    # nothing else), or a second torn frame in a row: a new stream reads the
+                    # packet size and payload again and sends the camera its address anew
+                    restart = status == self._arv.BufferStatus.CLEARED or bad_in_a_row > 0
+                    bad_in_a_row += 1
+                    more = tries.failed(f"incomplete frame ({status})", Recovery.RESYNC,
+                                        note="starting a new stream" if restart else "")
+                    if restart:
+                        self._drop_stream()
+                    if more:
                         continue
                     break
                 frame = self._to_frame(buf)

@@ -145,6 +145,45 @@ def test_exposure_change_shows_in_metadata_and_signal(shared_fake):
         cam.close()
 
 
+class _StreamHandingBackUnfilled:
+    """The driver's real Aravis stream, except that its next pop hands back a buffer the
+    receiving thread never filled (status CLEARED), as a stream does when it cannot place the
+    camera's packets; CI met a restarted camera whose stream gave nothing else."""
+
+    def __init__(self, stream, size):
+        from spherelab.drivers.aravis_camera import load_aravis
+
+        self._real = stream
+        self._unfilled = load_aravis().Buffer.new_allocate(size)
+
+    def timeout_pop_buffer(self, timeout_us):
+        buf, self._unfilled = self._unfilled, None
+        return buf if buf is not None else self._real.timeout_pop_buffer(timeout_us)
+
+    def __getattr__(self, name):
+        return getattr(self._real, name)
+
+
+def test_a_stream_that_hands_back_unfilled_buffers_is_replaced(shared_fake):
+    from spherelab.drivers.aravis_camera import load_aravis
+
+    cam = open_camera(f"aravis://{DEVICE}", retries=2)
+    try:
+        cam.set_pixel_format("Mono16")
+        cam.acquire()
+        broken = _StreamHandingBackUnfilled(cam._stream, cam._cam.get_payload())
+        cam._stream = broken
+        assert broken._unfilled.get_status() == load_aravis().BufferStatus.CLEARED
+        lost, resyncs = cam.lost_frames, cam.recovery.health.resyncs
+        frame = cam.acquire()
+        # one frame lost, one resync, and the frame came from a new stream of the camera's
+        assert cam.lost_frames == lost + 1 and cam.recovery.health.resyncs == resyncs + 1
+        assert cam._stream is not broken and cam._stream is not broken._real
+        assert frame.data.dtype == np.uint16 and frame.meta.pixel_format == "Mono16"
+    finally:
+        cam.close()
+
+
 def test_unknown_device_id_names_what_was_found(shared_fake):
     with pytest.raises(CameraNotFound, match="no GenICam camera with id 'nope'"):
         open_camera("aravis://nope")
@@ -165,9 +204,13 @@ def test_recovers_when_the_camera_is_killed_and_restarted(fake):
         assert before.data.shape == (192, 256)
         cam.retries = 0
         _stop(fake["proc"])
-        # gone and not back: a typed error, not a hang
+        # gone and not back: a typed error, not a hang. Frames the camera sent before it died
+        # may still be in the socket's buffer when the receiving thread is late (a loaded
+        # machine: a CI-like run lost 1 of 15 to it); at most one per stream buffer, then the
+        # error
         with pytest.raises(CameraNotFound, match="did not come back"):
-            cam.acquire(timeout_s=0.5)
+            for _ in range(cam.n_buffers + 1):
+                assert cam.acquire(timeout_s=0.5).data.shape == (192, 256)
         fake["proc"] = _start_fake()
         cam.reconnect_attempts = 40
         # the first frame of a restarted camera: generous, the suite shares the cores (a
