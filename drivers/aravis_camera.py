@@ -374,7 +374,6 @@ class AravisCamera(ReconnectAttemptKnobs, Camera):
                 self._reconnect()  # it was gone at the last call; look for it again
             self._camera()
             tries = self.recovery.operation("acquire")
-            bad_in_a_row = 0  # incomplete frames since the last good one, this call
             while True:
                 tries.attempt()
                 try:
@@ -402,12 +401,14 @@ class AravisCamera(ReconnectAttemptKnobs, Camera):
                 if status != self._arv.BufferStatus.SUCCESS:
                     self.lost_frames += 1
                     self._stream.push_buffer(buf)
-                    # a buffer handed back unfilled (CLEARED: the receiving thread could not
-                    # place the camera's packets in it; CI saw a freshly restarted camera give
-                    # nothing else), or a second torn frame in a row: a new stream reads the
-                    # packet size and payload again and sends the camera its address anew
-                    restart = status == self._arv.BufferStatus.CLEARED or bad_in_a_row > 0
-                    bad_in_a_row += 1
+                    # a buffer handed back unfilled (CLEARED): the receiving thread took
+                    # foreign packets for this stream's. Aravis' packet-socket receiver (used
+                    # when the process may open AF_PACKET, e.g. as root; the shipped unit may
+                    # not) parses what reaches the interface before its port filter is on;
+                    # CI's busy loopback gave a restarted camera nothing else. A new stream
+                    # starts clean. A torn frame (missing packets) is retried on this stream:
+                    # a new one's first frame is the likeliest to tear
+                    restart = status == self._arv.BufferStatus.CLEARED
                     more = tries.failed(f"incomplete frame ({status})", Recovery.RESYNC,
                                         note="starting a new stream" if restart else "")
                     if restart:

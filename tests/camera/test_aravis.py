@@ -167,20 +167,28 @@ class _StreamHandingBackUnfilled:
 def test_a_stream_that_hands_back_unfilled_buffers_is_replaced(shared_fake):
     from spherelab.drivers.aravis_camera import load_aravis
 
-    cam = open_camera(f"aravis://{DEVICE}", retries=2)
+    cam = open_camera(f"aravis://{DEVICE}", retries=3)
+    broken = None
     try:
         cam.set_pixel_format("Mono16")
         cam.acquire()
         broken = _StreamHandingBackUnfilled(cam._stream, cam._cam.get_payload())
+        real = broken._real
         cam._stream = broken
         assert broken._unfilled.get_status() == load_aravis().BufferStatus.CLEARED
         lost, resyncs = cam.lost_frames, cam.recovery.health.resyncs
         frame = cam.acquire()
-        # one frame lost, one resync, and the frame came from a new stream of the camera's
-        assert cam.lost_frames == lost + 1 and cam.recovery.health.resyncs == resyncs + 1
-        assert cam._stream is not broken and cam._stream is not broken._real
+        # the frame came from a new stream of the camera's, after at least the injected loss
+        # (CI's busy loopback made a new stream's first buffer come back unfilled as well:
+        # Aravis' packet-socket receiver parses what arrives before its port filter is on)
+        assert cam._stream is not broken and cam._stream is not real
+        assert cam.lost_frames >= lost + 1 and cam.recovery.health.resyncs >= resyncs + 1
         assert frame.data.dtype == np.uint16 and frame.meta.pixel_format == "Mono16"
     finally:
+        if broken is not None:
+            # a failed assertion's traceback keeps this frame's locals: the old stream would
+            # keep the device, and its control privilege, from the next test's camera
+            broken._real = real = None
         cam.close()
 
 
