@@ -80,8 +80,13 @@ class AravisCamera(ReconnectAttemptKnobs, Camera):
     def __init__(self, url: str, *, n_buffers: int = 4, frame_rate_hz: float | None = 20.0,
                  retries: int = 3, reconnect_attempts: int = 20,
                  reconnect_wait_s: float = 0.25, reconnect_s: float | None = None,
-                 enable_fake: bool = False, frame_timeout_s: float = 5.0) -> None:
+                 enable_fake: bool = False, frame_timeout_s: float = 5.0,
+                 packet_socket: bool = True) -> None:
         super().__init__(url)
+        # GigE Vision: let Aravis receive through its AF_PACKET ring when the process may open
+        # one (root); False keeps to the UDP socket, the only receiver the shipped systemd
+        # unit allows
+        self.packet_socket = bool(packet_socket)
         self.frame_timeout_s = float(frame_timeout_s)
         u = urlparse(url)
         if u.scheme != "aravis":
@@ -281,6 +286,8 @@ class AravisCamera(ReconnectAttemptKnobs, Camera):
                 cam.set_frame_rate(self.frame_rate_hz)
             except Exception:
                 pass  # not every camera exposes a frame-rate control
+        if not self.packet_socket and cam.is_gv_device():
+            cam.gv_set_stream_options(arv.GvStreamOption.PACKET_SOCKET_DISABLED)
         self._stream = cam.create_stream(None, None)
         self._tune_stream(self._stream)
         size = cam.get_payload()
@@ -297,12 +304,21 @@ class AravisCamera(ReconnectAttemptKnobs, Camera):
     # busy one the receiving thread is late and whole frames were dropped (CI: 5 in 20 s)
     PACKET_TIMEOUT_US = 100_000
     FRAME_RETENTION_US = 1_000_000
+    # The UDP receiver's socket buffer. Aravis' "auto" sizes it to one frame's payload, but the
+    # kernel charges each datagram its buffer overhead too, so a frame never fit: through the
+    # UDP socket every 512x512 Mono16 frame of the fake camera came torn (80 of 80), with a
+    # fixed 4 MiB none after a stream's first (0 of 80). The kernel caps it at
+    # net.core.rmem_max (docs/instruments.md); the AF_PACKET ring has its own 32 MiB
+    SOCKET_BUFFER_BYTES = 8 << 20
 
     def _tune_stream(self, stream: Any) -> None:
         for prop, value in (("packet-timeout", self.PACKET_TIMEOUT_US),
                             ("frame-retention", self.FRAME_RETENTION_US)):
             if stream.find_property(prop) is not None:  # USB3 Vision streams have neither
                 stream.set_property(prop, value)
+        if stream.find_property("socket-buffer") is not None:
+            stream.set_property("socket-buffer", self._arv.GvStreamSocketBuffer.FIXED)
+            stream.set_property("socket-buffer-size", self.SOCKET_BUFFER_BYTES)
 
     def _stop(self) -> None:
         if self._running and self._cam is not None:

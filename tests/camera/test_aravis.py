@@ -145,6 +145,34 @@ def test_exposure_change_shows_in_metadata_and_signal(shared_fake):
         cam.close()
 
 
+def _rmem_max() -> int:
+    try:
+        with open("/proc/sys/net/core/rmem_max") as f:
+            return int(f.read())
+    except (OSError, ValueError):
+        return 0
+
+
+@pytest.mark.requires(None if _rmem_max() >= 2 << 20 else
+                      f"net.core.rmem_max is {_rmem_max()} bytes: the UDP receiver needs more "
+                      "socket buffer than that (sysctl -w net.core.rmem_max=8388608)")
+def test_the_udp_receiver_the_shipped_unit_allows_delivers_whole_frames(shared_fake):
+    """The tests run as root, where Aravis receives through an AF_PACKET ring; the shipped unit
+    allows no AF_PACKET, so a lab's daemon receives through a UDP socket. Full-size Mono16
+    frames through it: with Aravis' own socket-buffer sizing every one came torn."""
+    cam = open_camera(f"aravis://{DEVICE}", packet_socket=False)
+    try:
+        cam.set_pixel_format("Mono16")
+        _, _, w, h = cam.get_region()
+        frames = [cam.acquire() for _ in range(10)]
+        assert all(f.data.shape == (h, w) and f.data.dtype == np.uint16 for f in frames)
+        assert cam._stream.get_property("socket-buffer-size") == type(cam).SOCKET_BUFFER_BYTES
+        # a stream's first frame may tear before Aravis sizes the socket; the retries absorb it
+        assert cam.lost_frames <= cam.retries
+    finally:
+        cam.close()
+
+
 class _StreamHandingBackUnfilled:
     """The driver's real Aravis stream, except that its next pop hands back a buffer the
     receiving thread never filled (status CLEARED), as a stream does when it cannot place the
